@@ -45,13 +45,29 @@ def synth(
     workers: Annotated[int, typer.Option(min=1, help="Parallel rendering processes.")] = 1,
     frames_per_sequence: Annotated[int, typer.Option(min=1, help="Frames per room/session.")]
     = 10,
+    robot_absent: Annotated[float | None, typer.Option(
+        min=0.0, max=1.0, help="Share of sequences without the robot (1: a negatives set) "
+                               "(default 0.12).")] = None,
+    distractors: Annotated[tuple[int, int] | None, typer.Option(
+        help="Other robots per room, min max (default 0 3).")] = None,
+    boxes: Annotated[tuple[int, int] | None, typer.Option(
+        help="Cabinets, crates and pillars per room, min max (default 2 8).")] = None,
 ) -> None:
     """Render synthetic headset depth frames of the robot in randomised rooms."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     from model.synth import SynthConfig, generate
 
-    cfg = SynthConfig(frames_per_sequence=frames_per_sequence)
+    over: dict = {"frames_per_sequence": frames_per_sequence}
+    if robot_absent is not None:
+        over["p_robot_absent"] = robot_absent
+    for name, key, value in (("--distractors", "n_distractors", distractors),
+                             ("--boxes", "n_boxes", boxes)):
+        if value is not None:
+            if not 0 <= value[0] <= value[1]:
+                raise typer.BadParameter(f"{name} needs 0 <= min <= max, got {value}")
+            over[key] = tuple(value)
+    cfg = SynthConfig(**over)
     with Progress("[progress.description]{task.description}", BarColumn(),
                   MofNCompleteColumn(), "{task.fields[rate]}", TimeRemainingColumn()) as bar:
         task = bar.add_task("rendering", total=frames, rate="")
@@ -141,6 +157,61 @@ def eval_(
     typer.echo(m.table())
     if json_out:
         write_json(m, json_out, data=str(data), checkpoint=str(checkpoint or "default"))
+
+
+@app.command()
+def mine(
+    data: Annotated[list[Path], typer.Argument(help="Datasets whose robot-free frames to score.")],
+    json_out: Annotated[Path, typer.Option("--json", help="Write the scores here.")],
+    checkpoint: Annotated[Path | None, typer.Option(help="Default: the shipped weights.")]
+    = None,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+) -> None:
+    """Score every robot-free frame: where the detector fires without a robot (hard negatives)."""
+    from rich.progress import Progress
+
+    from model.mining import mine as run_mine
+    from model.mining import write_scores
+
+    total = sum(1 for d in data for _ in (d / "labels").glob("*.json"))
+    try:
+        with Progress() as bar:
+            task = bar.add_task("mining", total=total)
+            scores = run_mine(checkpoint, data, device=device,
+                              progress=lambda n: bar.advance(task, n))
+    except (FileNotFoundError, ValueError) as e:
+        raise typer.BadParameter(str(e)) from e
+    import numpy as np
+
+    write_scores(scores, json_out, checkpoint)
+    for root, s in scores.items():
+        v = np.array(list(s.values()))
+        typer.echo(f"{root}: {len(v)} robot-free frames, "
+                   f"{int((v >= 0.5).sum())} with a detection >= 0.5")
+
+
+@app.command()
+def mix(
+    data: Annotated[list[Path], typer.Argument(help="Source datasets (same sensor and robot).")],
+    out: Annotated[Path, typer.Option(help="New dataset directory (symlinks).")],
+    robot_repeats: Annotated[int, typer.Option(min=1, help="Copies of each robot frame.")] = 1,
+    hard: Annotated[Path | None, typer.Option(help="Scores from `robocal mine`.")] = None,
+    hard_threshold: Annotated[float, typer.Option(help="A robot-free frame scoring this or "
+                                                       "more is hard.")] = 0.3,
+    hard_repeats: Annotated[int, typer.Option(min=0, help="Extra copies of each hard frame.")]
+    = 3,
+) -> None:
+    """Mix datasets into one for training, repeating robot frames and mined hard negatives."""
+    from model.mining import build_mix, read_scores
+
+    try:
+        scores = read_scores(hard) if hard else None
+        counts = build_mix(out, data, robot_repeats=robot_repeats, hard=scores,
+                           hard_threshold=hard_threshold,
+                           hard_repeats=hard_repeats if hard else 0)
+    except (FileExistsError, FileNotFoundError, ValueError) as e:
+        raise typer.BadParameter(str(e)) from e
+    typer.echo(json.dumps(counts))
 
 
 @app.command()
