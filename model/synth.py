@@ -76,6 +76,11 @@ class SynthConfig:
     n_furniture: tuple[int, int] = (4, 14)
     n_distractors: tuple[int, int] = (0, 3)
     n_boxes: tuple[int, int] = (2, 8)  # procedural cabinets, crates, pillars
+    # Robot-free sequences with a look-alike standing where the robot would be, in the
+    # middle of the view: a cabinet of the robot's size (maybe with something on top), a
+    # Husky alone or another robot. 0 (the default) draws nothing, so sets rendered
+    # without it are unchanged.
+    p_decoy: float = 0.0
     oversample: float = 1.3  # render focal length relative to the sensor's
     # Localisation noise on the reported T_map_base (AMCL-like), per frame.
     loc_sigma_m: float = 0.02
@@ -468,9 +473,37 @@ def build_room(scene: Scene, plan: SequencePlan, rng: np.random.Generator,
                 scene.add_box(half, np.array([xy[0], xy[1], half[2]]),
                               rng.uniform(-np.pi, np.pi), col)
         counts["boxes"] += xy is not None
+    if not plan.robot_present and cfg.p_decoy > 0 and rng.random() < cfg.p_decoy:
+        add_decoy(scene, plan.robot_poses[0], rng)
+        counts["decoys"] = 1
     if plan.robot_present:
         scene.add_robot()
     return counts
+
+
+def add_decoy(scene: Scene, T_map_base: np.ndarray, rng: np.random.Generator) -> None:
+    """Something robot-like at the robot's (empty) place: the hardest negatives there are."""
+    xy, yaw = T_map_base[:2, 3], float(np.arctan2(T_map_base[1, 0], T_map_base[0, 0]))
+    kind = rng.integers(3)
+    if kind == 2:  # another robot, the Husky without its arm and the iiwa alone most often
+        pick = rng.integers(3)
+        name = ("husky/husky.urdf", "kuka_iiwa/model.urdf")[pick] if pick < 2 else \
+            DISTRACTORS[rng.integers(len(DISTRACTORS))][0]
+        urdf, (s0, s1) = next(d for d in DISTRACTORS if d[0] == name)
+        scene.add_on_floor(urdf, rng.uniform(s0, s1), xy, yaw + rng.normal(0, 0.3), rng)
+        return
+    # A cabinet or crate about the robot's box (l, w, h scaled 0.7 to 1.3)
+    half = np.asarray(scene.profile.box_size) / 2 * rng.uniform(0.7, 1.3, size=3)
+    if kind == 1:
+        half[2] *= rng.uniform(0.3, 0.6)  # low, with a box or post standing on top
+    col = [*rng.uniform(0.2, 0.9, size=3).tolist(), 1.0]
+    scene.add_box(half, np.array([xy[0], xy[1], half[2]]), yaw, col)
+    if kind == 1:
+        top = np.array([rng.uniform(0.05, 0.25), rng.uniform(0.05, 0.25),
+                        rng.uniform(0.15, 0.45)])
+        off = rot_z(yaw)[:2, :2] @ (rng.uniform(-0.5, 0.5, size=2) * (half[:2] - top[:2]))
+        scene.add_box(top, np.array([xy[0] + off[0], xy[1] + off[1], 2 * half[2] + top[2]]),
+                      yaw + rng.uniform(-0.5, 0.5), col)
 
 
 def render_sequence(

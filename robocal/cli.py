@@ -52,13 +52,16 @@ def synth(
         help="Other robots per room, min max (default 0 3).")] = None,
     boxes: Annotated[tuple[int, int] | None, typer.Option(
         help="Cabinets, crates and pillars per room, min max (default 2 8).")] = None,
+    decoys: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="Share of robot-free sequences with a look-alike (a robot-sized "
+                               "cabinet, a Husky alone) where the robot would be.")] = 0.0,
 ) -> None:
     """Render synthetic headset depth frames of the robot in randomised rooms."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     from model.synth import SynthConfig, generate
 
-    over: dict = {"frames_per_sequence": frames_per_sequence}
+    over: dict = {"frames_per_sequence": frames_per_sequence, "p_decoy": decoys}
     if robot_absent is not None:
         over["p_robot_absent"] = robot_absent
     for name, key, value in (("--distractors", "n_distractors", distractors),

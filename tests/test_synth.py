@@ -102,3 +102,28 @@ def test_same_seed_gives_identical_files_whatever_the_workers(tmp_path):
         assert filecmp.cmp(tmp_path / "a" / name, tmp_path / "b" / name, shallow=False), name
     assert not filecmp.cmp(tmp_path / "a" / "frames" / "000000.npz",
                            tmp_path / "c" / "frames" / "000000.npz", shallow=False)
+
+
+def _points_at_the_robots_place(ds: Dataset, i: int) -> int:
+    """Points above the floor within 0.8 m of where the robot stands (frame i's truth)."""
+    f, lab = ds.frame(i), ds.label(i)
+    T_map_world = T_from_list(lab.extra["truth"]["T_map_world"])
+    T_map_base = T_from_list(lab.extra["truth"]["T_map_base"])
+    pts = transform_points(T_map_world @ f.T_world_camera, ds.sensor.points(f.depth))
+    near = np.linalg.norm(pts[:, :2] - T_map_base[:2, 3], axis=1) < 0.8
+    return int((near & (pts[:, 2] > 0.15)).sum())
+
+
+def test_decoys_stand_where_the_robot_would_be(tmp_path):
+    # The same rooms (the decoy is drawn after everything else): with the decoy the robot's
+    # empty place is occupied, without it that place is bare floor.
+    cfg = dict(p_robot_absent=1.0, frames_per_sequence=2, p_look_away=0.0, p_partial=0.0)
+    generate(tmp_path / "with", 6, seed=3, cfg=SynthConfig(p_decoy=1.0, **cfg))
+    generate(tmp_path / "without", 6, seed=3, cfg=SynthConfig(**cfg))
+    with_, without = Dataset(tmp_path / "with"), Dataset(tmp_path / "without")
+    for i in range(0, 6, 2):  # the first frame of each sequence: the decoy's own pose
+        assert with_.label(i).status == NO_ROBOT
+        assert with_.label(i).extra["scene"]["decoys"] == 1
+        assert "decoys" not in without.label(i).extra["scene"]
+        assert _points_at_the_robots_place(with_, i) > 100
+        assert _points_at_the_robots_place(without, i) < 20
