@@ -52,6 +52,9 @@ def synth(
         help="Other robots per room, min max (default 0 3).")] = None,
     boxes: Annotated[tuple[int, int] | None, typer.Option(
         help="Cabinets, crates and pillars per room, min max (default 2 8).")] = None,
+    look_away: Annotated[float | None, typer.Option(
+        min=0.0, max=1.0, help="Share of frames aimed away from the robot (default 0.06).")]
+    = None,
     decoys: Annotated[float, typer.Option(
         min=0.0, max=1.0, help="Share of robot-free sequences with a look-alike (a robot-sized "
                                "cabinet, a Husky alone) where the robot would be.")] = 0.0,
@@ -64,6 +67,8 @@ def synth(
     over: dict = {"frames_per_sequence": frames_per_sequence, "p_decoy": decoys}
     if robot_absent is not None:
         over["p_robot_absent"] = robot_absent
+    if look_away is not None:
+        over["p_look_away"] = look_away
     for name, key, value in (("--distractors", "n_distractors", distractors),
                              ("--boxes", "n_boxes", boxes)):
         if value is not None:

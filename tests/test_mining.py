@@ -110,11 +110,13 @@ def test_cli_synth_negatives_set(tmp_path: Path) -> None:
     runner = CliRunner()
     r = runner.invoke(app, ["synth", "--out", str(tmp_path / "neg"), "--frames", "4",
                             "--seed", "5", "--frames-per-sequence", "2", "--robot-absent", "1",
-                            "--distractors", "1", "2", "--boxes", "5", "5"])
+                            "--distractors", "1", "2", "--boxes", "5", "5", "--look-away", "0",
+                            "--decoys", "0.5"])
     assert r.exit_code == 0, r.output
     ds = Dataset(tmp_path / "neg")
     cfg = ds.meta["generator"]["config"]
-    assert (cfg["p_robot_absent"], cfg["n_distractors"], cfg["n_boxes"]) == (1.0, [1, 2], [5, 5])
+    assert (cfg["p_robot_absent"], cfg["n_distractors"], cfg["n_boxes"], cfg["p_look_away"],
+            cfg["p_decoy"]) == (1.0, [1, 2], [5, 5], 0.0, 0.5)
     assert all(ds.label(i).status == "no_robot" for i in range(len(ds)))
     r = runner.invoke(app, ["synth", "--out", str(tmp_path / "bad"), "--distractors", "3", "1"])
     assert r.exit_code == 2 and "min <= max" in r.output
