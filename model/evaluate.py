@@ -98,24 +98,31 @@ class Metrics:
     flip_rate: float  # of those detections, the share more than 90 degrees off
     size_err_mean_m: list[float] = field(default_factory=list)  # |l|, |w|, |h| errors
     fp_rate_empty: float = 0.0  # empty frames with a detection of score >= 0.5
+    fp_empty_frames: int = 0  # how many
     latency_ms_median: float = 0.0
     latency_ms_p90: float = 0.0
 
     def table(self) -> str:
+        """Markdown rows; n/a where the set has nothing to measure (no robots, no empties)."""
+        def f(v: float, spec: str, scale: float = 1.0) -> str:
+            return "n/a" if not np.isfinite(v) else f"{scale * v:{spec}}"
+
+        pos = f"{f(self.pos_err_median_m, '.1f', 100)} cm / {f(self.pos_err_p90_m, '.1f', 100)} cm"
         rows = [
             ("frames (robot / hard / empty)",
              f"{self.frames} ({self.robot_frames} / {self.hard_robots} / {self.empty_frames})"),
-            ("AP@0.25", f"{self.ap25:.3f}"), ("AP@0.5", f"{self.ap50:.3f}"),
-            ("top-1 recall @0.25", f"{self.top1_recall:.3f}"),
-            ("base position error median / p90",
-             f"{100 * self.pos_err_median_m:.1f} cm / {100 * self.pos_err_p90_m:.1f} cm"),
-            ("yaw error median", f"{self.yaw_err_median_deg:.2f} deg"),
-            ("heading flips (of matches)", f"{100 * self.flip_rate:.2f} %"),
+            ("AP@0.25", f(self.ap25, ".3f")), ("AP@0.5", f(self.ap50, ".3f")),
+            ("top-1 recall @0.25", f(self.top1_recall, ".3f")),
+            ("base position error median / p90", pos),
+            ("yaw error median", f"{f(self.yaw_err_median_deg, '.2f')} deg"),
+            ("heading flips (of matches)", f"{f(self.flip_rate, '.2f', 100)} %"),
             ("size error mean (l, w, h)",
-             ", ".join(f"{100 * e:.1f}" for e in self.size_err_mean_m) + " cm"),
-            ("empty frames with a detection >= 0.5", f"{100 * self.fp_rate_empty:.2f} %"),
+             ", ".join(f(e, ".1f", 100) for e in self.size_err_mean_m) + " cm"),
+            ("empty frames with a detection >= 0.5",
+             f"{f(self.fp_rate_empty, '.2f', 100)} % ({self.fp_empty_frames} of "
+             f"{self.empty_frames})"),
             ("latency per frame median / p90",
-             f"{self.latency_ms_median:.0f} ms / {self.latency_ms_p90:.0f} ms"),
+             f"{f(self.latency_ms_median, '.0f')} ms / {f(self.latency_ms_p90, '.0f')} ms"),
         ]
         w = max(len(k) for k, _ in rows)
         return "\n".join(f"| {k:<{w}} | {v} |" for k, v in rows)
@@ -169,13 +176,13 @@ def compute_metrics(results: list[FrameResult], center_base: np.ndarray) -> Metr
     return Metrics(
         frames=len(results), robot_frames=robot_frames,
         hard_robots=int(sum(r.gt_hard.sum() for r in results)), empty_frames=empty,
-        ap25=aps[0.25], ap50=aps[0.5], top1_recall=hits / max(robot_frames, 1),
+        ap25=aps[0.25], ap50=aps[0.5], top1_recall=hits / robot_frames if robot_frames else nan,
         pos_err_median_m=float(np.median(pos)) if pos else nan,
         pos_err_p90_m=float(np.percentile(pos, 90)) if pos else nan,
         yaw_err_median_deg=float(np.median(yaw)) if yaw else nan,
         flip_rate=float(np.mean(np.array(yaw) > FLIP_DEG)) if yaw else nan,
         size_err_mean_m=np.mean(size, axis=0).tolist() if size else [nan] * 3,
-        fp_rate_empty=fp_empty / max(empty, 1),
+        fp_rate_empty=fp_empty / empty if empty else nan, fp_empty_frames=fp_empty,
         latency_ms_median=float(np.median(lat)) if len(lat) else nan,
         latency_ms_p90=float(np.percentile(lat, 90)) if len(lat) else nan,
     )
@@ -214,4 +221,10 @@ def evaluate(data: str | Path, checkpoint: str | Path | None = None, device: str
 def write_json(metrics: Metrics, path: str | Path, **context) -> None:
     from model.dataset import write_atomic
 
-    write_atomic(Path(path), json.dumps({**context, **asdict(metrics)}, indent=2).encode())
+    def finite(v):  # NaN (nothing to measure) is not JSON: null
+        if isinstance(v, list):
+            return [finite(x) for x in v]
+        return None if isinstance(v, float) and not np.isfinite(v) else v
+
+    doc = {k: finite(v) for k, v in {**context, **asdict(metrics)}.items()}
+    write_atomic(Path(path), json.dumps(doc, indent=2, allow_nan=False).encode())

@@ -57,3 +57,18 @@ def test_metrics_errors_and_empty_frame_false_positives():
 
     assert m.pos_err_median_m == pytest.approx(np.linalg.norm(base(off) - base(GT)))
     assert m.pos_err_median_m != pytest.approx(0.05)  # the heading's lever arm counts
+    assert m.fp_empty_frames == 1 and "50.00 % (1 of 2)" in m.table()
+
+
+def test_a_set_without_robots_reports_na_and_writes_valid_json(tmp_path):
+    import json
+
+    from model.evaluate import write_json
+
+    m = compute_metrics([fr([GT], [0.7], gts=()), fr([], [], gts=())], CB)
+    assert m.fp_rate_empty == pytest.approx(0.5) and np.isnan(m.top1_recall)
+    assert "| AP@0.25" in m.table() and "n/a" in m.table() and "nan" not in m.table()
+    write_json(m, tmp_path / "m.json", data="neg")
+    doc = json.loads((tmp_path / "m.json").read_text())  # strict JSON: no NaN
+    assert doc["ap25"] is None and doc["top1_recall"] is None and doc["fp_rate_empty"] == 0.5
+    assert doc["size_err_mean_m"] == [None, None, None]
