@@ -176,21 +176,23 @@ def mine(
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
 ) -> None:
     """Score every robot-free frame: where the detector fires without a robot (hard negatives)."""
+    import numpy as np
     from rich.progress import Progress
 
+    from model.dataset import Dataset
     from model.mining import mine as run_mine
     from model.mining import write_scores
 
-    total = sum(1 for d in data for _ in (d / "labels").glob("*.json"))
     try:
+        sets = [Dataset(d) for d in data]
+        total = sum(1 for ds in sets for fid in ds.ids
+                    if (lab := ds.label(fid)) is not None and lab.usable and not lab.robots)
         with Progress() as bar:
             task = bar.add_task("mining", total=total)
             scores = run_mine(checkpoint, data, device=device,
                               progress=lambda n: bar.advance(task, n))
     except (FileNotFoundError, ValueError) as e:
         raise typer.BadParameter(str(e)) from e
-    import numpy as np
-
     write_scores(scores, json_out, checkpoint)
     for root, s in scores.items():
         v = np.array(list(s.values()))
