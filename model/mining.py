@@ -31,7 +31,7 @@ def mine(checkpoint: str | Path | None, roots: Sequence[str | Path], device: str
     """The top detection score on every usable robot-free frame of each dataset.
 
     Returns {resolved root: {frame id: score}}; a frame with no detection scores 0.
-    checkpoint None: the shipped weights.
+    checkpoint None: the shipped weights. progress(1) after every frame looked at.
     """
     from model.detector import Detector
 
@@ -42,10 +42,9 @@ def mine(checkpoint: str | Path | None, roots: Sequence[str | Path], device: str
         scores: dict[str, float] = {}
         for fid in ds.ids:
             label = ds.label(fid)
-            if label is None or not label.usable or label.robots:
-                continue
-            dets = det.detect(ds.sample(fid).points)
-            scores[fid] = dets[0].score if dets else 0.0
+            if label is not None and label.usable and not label.robots:
+                dets = det.detect(ds.sample(fid).points)
+                scores[fid] = dets[0].score if dets else 0.0
             if progress:
                 progress(1)
         out[str(Path(root).resolve())] = scores
@@ -129,7 +128,8 @@ def build_mix(out: str | Path, sources: Sequence[str | Path], robot_repeats: int
                     copies = robot_repeats
                     counts["robot"] += 1
                 else:
-                    extra = hard_repeats if mined.get(fid, 0.0) >= hard_threshold else 0
+                    # only a scored frame can be hard (a threshold <= 0 must not make all)
+                    extra = hard_repeats if fid in mined and mined[fid] >= hard_threshold else 0
                     copies = 1 + extra
                     counts["robot_free"] += 1
                     counts["hard"] += extra

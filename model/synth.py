@@ -47,6 +47,9 @@ DISTRACTORS: list[tuple[str, tuple[float, float]]] = [
     ("quadruped/minitaur.urdf", (1.0, 1.5)),
     ("husky/husky.urdf", (1.0, 1.0)),  # the base alone: only the arm makes it the target
 ]
+# The decoys drawn most often: the Husky without its arm, the iiwa without its base.
+_DECOY_ROBOTS = tuple(next(k for k, (u, _) in enumerate(DISTRACTORS) if u == name)
+                      for name in ("husky/husky.urdf", "kuka_iiwa/model.urdf"))
 # Furniture and clutter from pybullet_data: (urdf, scale range).
 FURNITURE: list[tuple[str, tuple[float, float]]] = [
     ("table/table.urdf", (0.9, 1.4)),
@@ -487,9 +490,8 @@ def add_decoy(scene: Scene, T_map_base: np.ndarray, rng: np.random.Generator) ->
     kind = rng.integers(3)
     if kind == 2:  # another robot, the Husky without its arm and the iiwa alone most often
         pick = rng.integers(3)
-        name = ("husky/husky.urdf", "kuka_iiwa/model.urdf")[pick] if pick < 2 else \
-            DISTRACTORS[rng.integers(len(DISTRACTORS))][0]
-        urdf, (s0, s1) = next(d for d in DISTRACTORS if d[0] == name)
+        k = _DECOY_ROBOTS[pick] if pick < 2 else rng.integers(len(DISTRACTORS))
+        urdf, (s0, s1) = DISTRACTORS[k]
         scene.add_on_floor(urdf, rng.uniform(s0, s1), xy, yaw + rng.normal(0, 0.3), rng)
         return
     # A cabinet or crate about the robot's box (l, w, h scaled 0.7 to 1.3)

@@ -184,9 +184,7 @@ def mine(
     from model.mining import write_scores
 
     try:
-        sets = [Dataset(d) for d in data]
-        total = sum(1 for ds in sets for fid in ds.ids
-                    if (lab := ds.label(fid)) is not None and lab.usable and not lab.robots)
+        total = sum(len(Dataset(d)) for d in data)
         with Progress() as bar:
             task = bar.add_task("mining", total=total)
             scores = run_mine(checkpoint, data, device=device,
@@ -217,8 +215,7 @@ def mix(
     try:
         scores = read_scores(hard) if hard else None
         counts = build_mix(out, data, robot_repeats=robot_repeats, hard=scores,
-                           hard_threshold=hard_threshold,
-                           hard_repeats=hard_repeats if hard else 0)
+                           hard_threshold=hard_threshold, hard_repeats=hard_repeats)
     except (FileExistsError, FileNotFoundError, ValueError) as e:
         raise typer.BadParameter(str(e)) from e
     typer.echo(json.dumps(counts))

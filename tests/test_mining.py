@@ -121,3 +121,9 @@ def test_cli_synth_negatives_set(tmp_path: Path) -> None:
     r = runner.invoke(app, ["synth", "--out", str(tmp_path / "bad"), "--distractors", "3", "1"])
     assert r.exit_code == 2 and "min <= max" in r.output
     assert not (tmp_path / "bad").exists()
+
+
+def test_mix_without_scores_has_no_hard_frames_whatever_the_threshold(tmp_path: Path) -> None:
+    a = make_dataset(tmp_path / "a", 8, no_robot_every=4)
+    counts = build_mix(tmp_path / "mix", [a.root], hard_threshold=0.0, hard_repeats=3)
+    assert counts["hard"] == 0 and counts["frames"] == 8
