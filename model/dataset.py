@@ -208,10 +208,14 @@ class Dataset:
         data = json.dumps(label.to_json(), indent=1).encode()
         write_atomic(self.root / "labels" / f"{fid}.json", data)
 
-    def sample(self, i: int | str, frame: Frame | None = None) -> Sample:
-        """Upright points and boxes of a frame (its label's robots; none if unlabelled)."""
+    def sample(self, i: int | str, frame: Frame | None = None,
+               label: Label | None = None) -> Sample:
+        """Upright points and boxes of a frame (its label's robots; none if unlabelled).
+
+        frame, label: already read ones, so that a caller who has them reads no file twice.
+        """
         frame = frame or self.frame(i)
-        label = self.label(frame.id)
+        label = label if label is not None else self.label(frame.id)
         T_wu = T_world_upright(frame.T_world_camera, self.world_up)
         T_uw = inv_T(T_wu)
         pts = transform_points(T_uw @ frame.T_world_camera, frame.camera_points(self.sensor))

@@ -92,7 +92,10 @@ class Detector:
             # Without infer_points (the paper tests whole clouds) pad to the largest cloud
             # with repeats of each cloud's own points.
             n = self.cfg.infer_points or max(len(finite[i]) for i in todo)
-            xyz = np.stack([self.prepare(finite[i], n) for i in todo])  # (B,n,3)
+            # finite already: subsample as prepare() does, without filtering a second time
+            seed = self.cfg.infer_seed
+            xyz = np.stack([subsample(finite[i], n, np.random.default_rng(seed))
+                            for i in todo])  # (B,n,3)
             with torch.inference_mode():
                 out = self.model(torch.from_numpy(xyz).to(self.device))
                 boxes, scores = self.model.decode(out)  # (B,P,7), (B,P)

@@ -43,7 +43,7 @@ def mine(checkpoint: str | Path | None, roots: Sequence[str | Path], device: str
         for fid in ds.ids:
             label = ds.label(fid)
             if label is not None and label.usable and not label.robots:
-                dets = det.detect(ds.sample(fid).points)
+                dets = det.detect(ds.sample(fid, label=label).points)
                 scores[fid] = dets[0].score if dets else 0.0
             if progress:
                 progress(1)

@@ -29,7 +29,7 @@ from model.dataset import LABELLED, NO_ROBOT, Dataset, Frame, Label, RobotLabel
 from model.frames import R_zup_from_yup
 from model.profiles import RobotProfile, load_profile
 from model.sensors import Sensor
-from model.transforms import inv_T, make_T, rot_z, rpy_to_R
+from model.transforms import inv_T, make_T, rot_z, rpy_to_R, yaw_of
 
 # synth-2: the headset world's origin lies in the room (synth-1: up to 28 m away); the
 # detector's view (points and boxes in the upright frame) is the same for both.
@@ -486,7 +486,7 @@ def build_room(scene: Scene, plan: SequencePlan, rng: np.random.Generator,
 
 def add_decoy(scene: Scene, T_map_base: np.ndarray, rng: np.random.Generator) -> None:
     """Something robot-like at the robot's (empty) place: the hardest negatives there are."""
-    xy, yaw = T_map_base[:2, 3], float(np.arctan2(T_map_base[1, 0], T_map_base[0, 0]))
+    xy, yaw = T_map_base[:2, 3], yaw_of(T_map_base[:3, :3])
     kind = rng.integers(3)
     if kind == 2:  # another robot, the Husky without its arm and the iiwa alone most often
         pick = rng.integers(3)

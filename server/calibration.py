@@ -62,11 +62,6 @@ def R_level(world_up: Sequence[float]) -> np.ndarray:
     return np.eye(3) + s * K + (1 - c) * K @ K  # Rodrigues
 
 
-def _heading(R: np.ndarray) -> float:
-    """Yaw about +z of a rotation's x axis (base x), radians."""
-    return float(np.arctan2(R[1, 0], R[0, 0]))
-
-
 @dataclass(frozen=True)
 class FusedEstimate:
     T_map_world: np.ndarray  # (4,4); R @ world_up = +z exactly
