@@ -180,6 +180,19 @@ async def _send_all(ws: ClientConnection, cfg: ClientConfig, source: FrameSource
         seq += 1
 
 
+async def close_session(ws: ClientConnection, receiver: asyncio.Task) -> None:
+    """Stop the receiving task and close the socket, whatever state either is in."""
+    receiver.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await receiver
+    await ws.close()
+
+
+def close_code_error(code: int | None) -> str | None:
+    """The error to report for the server's close code (None: a normal close, or none yet)."""
+    return None if code in (1000, None) else f"the server closed with code {code}"
+
+
 async def run_session(cfg: ClientConfig, source: FrameSource,
                       view: SessionObserver | None = None) -> SessionRun:
     """Play the source's frames to the server; returns every frame's record."""
@@ -199,10 +212,7 @@ async def run_session(cfg: ClientConfig, source: FrameSource,
         except TimeoutError:
             run.session_errors.append(f"no close within {cfg.answer_timeout_s:.0f} s of bye")
     finally:
-        receiver.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await receiver
-        await ws.close()
-    if run.close_code not in (1000, None) and not run.session_errors:
-        run.session_errors.append(f"the server closed with code {run.close_code}")
+        await close_session(ws, receiver)
+    if (err := close_code_error(run.close_code)) and not run.session_errors:
+        run.session_errors.append(err)
     return run

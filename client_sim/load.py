@@ -28,7 +28,14 @@ from rich.table import Table
 from websockets.exceptions import ConnectionClosed
 
 from client_sim import wire
-from client_sim.client import DEFAULT_CODEC, ClientConfig, SessionError, open_session
+from client_sim.client import (
+    DEFAULT_CODEC,
+    ClientConfig,
+    SessionError,
+    close_code_error,
+    close_session,
+    open_session,
+)
 from client_sim.frames import SimFrame
 from client_sim.summary import Percentiles, percentiles
 from model.sensors import Sensor
@@ -190,12 +197,9 @@ async def _session(i: int, opts: LoadOptions, fps: float, frames: list[Encoded],
     except TimeoutError:
         stats.errors.append(f"no close within {opts.grace_s:.0f} s of bye")
     finally:
-        receiver.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await receiver
-        await ws.close()
-    if stats.close_code not in (1000, None) and not stats.errors:
-        stats.errors.append(f"the server closed with code {stats.close_code}")
+        await close_session(ws, receiver)
+    if (err := close_code_error(stats.close_code)) and not stats.errors:
+        stats.errors.append(err)
 
 
 def _longest_wait(t_start: float, times: list[float]) -> float | None:

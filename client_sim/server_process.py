@@ -27,7 +27,21 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-class ServerProcess:
+class Loopback:
+    """The URLs of a robocal server listening on ``self.port`` of 127.0.0.1."""
+
+    port: int
+
+    @property
+    def http(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def ws(self) -> str:
+        return f"ws://127.0.0.1:{self.port}/v1/stream"
+
+
+class ServerProcess(Loopback):
     def __init__(self, checkpoint: Path | None = None, port: int | None = None,
                  token: str | None = None, log_level: str = "warning",
                  env: dict[str, str] | None = None) -> None:
@@ -38,14 +52,6 @@ class ServerProcess:
         # The child writes its log here for as long as it runs: no context manager fits.
         self.log = tempfile.NamedTemporaryFile(  # noqa: SIM115
             prefix="robocal-serve-", suffix=".log", delete=False)
-
-    @property
-    def http(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    @property
-    def ws(self) -> str:
-        return f"ws://127.0.0.1:{self.port}/v1/stream"
 
     def start(self) -> ServerProcess:
         cmd = [sys.executable, "-m", "robocal.cli", "serve", "--host", "127.0.0.1",

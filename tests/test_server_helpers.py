@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 from websockets.asyncio.client import ClientConnection, connect  # noqa: E402
 from websockets.exceptions import ConnectionClosed  # noqa: E402
 
+from client_sim.server_process import Loopback  # noqa: E402
 from model.transforms import T_to_list  # noqa: E402
 from server.codecs import encode_array  # noqa: E402
 from server.serve import DrainingServer, make_server  # noqa: E402
@@ -59,7 +60,7 @@ def write_random_checkpoint(path: Path, config: str = "tiny", seed: int = 0) -> 
     return path
 
 
-class LiveServer:
+class LiveServer(Loopback):
     """uvicorn serving create_app(settings) on a loopback port, in a background thread."""
 
     def __init__(self, settings: Settings) -> None:
@@ -72,14 +73,6 @@ class LiveServer:
         self.service = self.server.service
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
                                        daemon=True)
-
-    @property
-    def http(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    @property
-    def ws(self) -> str:
-        return f"ws://127.0.0.1:{self.port}/v1/stream"
 
     def start(self, timeout: float = 120.0) -> LiveServer:
         self.thread.start()
