@@ -6,7 +6,7 @@ Usage:
 Renders ``--frames`` frames each of HoloLens 2 long throw (320 x 288, 5 Hz) and AHAT
 (512 x 512, 45 Hz) with the simulated headset's live renderer (client_sim/render.py: a walk
 around the driving robot, time-of-flight artefacts included), then for each codec of
-server/codecs.py measures, per frame, the encoded size and the time ``encode_array`` and
+robocal/wire/codecs.py measures, per frame, the encoded size and the time ``encode_array`` and
 ``decode_array`` take (what the client and the server run), the best of ``--repeat`` runs.
 Times are the calling thread's CPU time (``time.thread_time``), so another process on the
 machine does not inflate them; wall time is reported beside it.
@@ -38,7 +38,7 @@ CODECS = ["raw", "zstd", "lz4", "png", "rvl"]
 
 
 def render(sensor: str, n: int, seed: int) -> tuple[list[np.ndarray], Any, float]:
-    from client_sim.render import LiveRenderer, RenderSpec
+    from robocal.client_sim.render import LiveRenderer, RenderSpec
 
     spec = RenderSpec(seed=seed, n_frames=n, sensor=sensor)
     scenario, sens, profile = spec.make()
@@ -61,7 +61,7 @@ def timed(fn: Any, repeat: int) -> tuple[Any, float, float]:
 
 
 def measure(frames: list[np.ndarray], sensor: Any, repeat: int) -> dict[str, dict[str, float]]:
-    from server.codecs import decode_array, encode_array
+    from robocal.wire.codecs import decode_array, encode_array
 
     limit = 1 << 26
     rows: dict[str, dict[str, list[float]]] = {}

@@ -82,8 +82,7 @@ def main() -> None:
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
     import numba
-
-    from model import pointops as po
+    from robocal.model import pointops as po
 
     xyz = room_cloud(args.points)
     feats = torch.randn(1, CHANNELS, NPOINT, generator=torch.Generator().manual_seed(1))

@@ -57,10 +57,11 @@ def rss_mb(pid: int) -> float:
 
 def frames(data: Path | None, tmp: Path) -> list[dict[str, Any]]:
     """Protocol frame messages (without seq) of a synthetic sequence, encoded once."""
-    from model.dataset import Dataset
-    from model.synth import SynthConfig, generate
-    from model.transforms import T_to_list
-    from server.codecs import encode_array
+    from robocal.model.dataset import Dataset
+    from robocal.model.synth import SynthConfig, generate
+
+    from robocal.geometry.transforms import T_to_list
+    from robocal.wire.codecs import encode_array
 
     if data is None:
         data = tmp / "seq"
@@ -171,10 +172,9 @@ def main() -> None:
             from dataclasses import replace
 
             import torch
-
-            from model.profiles import load_profile
-            from model.train import TRAIN_CPU, make_checkpoint
-            from model.votenet import CONFIGS, VoteNet
+            from robocal.model.profiles import load_profile
+            from robocal.model.train import TRAIN_CPU, make_checkpoint
+            from robocal.model.votenet import CONFIGS, VoteNet
 
             torch.manual_seed(0)
             cfg = replace(CONFIGS[args.random], name=f"{args.random}-random")

@@ -17,14 +17,14 @@ import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from robocal.client_sim import wire
+from robocal.client_sim.frames import FrameSource, SimFrame
+from robocal.client_sim.records import FrameRecord
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
-from client_sim import wire
-from client_sim.frames import FrameSource, SimFrame
-from client_sim.records import FrameRecord
-from model.sensors import Sensor
-from server.protocol import Error, Result, Welcome
+from robocal.geometry.sensors import Sensor
+from robocal.wire.protocol import Error, Result, Welcome
 
 # The measured default (docs/benchmarks.md, "Codecs"): the smallest depth frames of all the
 # codecs (a third smaller than zstd's) for about 1 ms of CPU, encode and decode together.

@@ -21,12 +21,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
-
-from client_sim.client import DEFAULT_CODEC, SessionError
-from client_sim.render import RenderAhead, RenderSpec
-from client_sim.server_process import ServerProcess
-from client_sim.sim import SimOptions, play
-from client_sim.view import verdict_text
+from robocal.client_sim.client import DEFAULT_CODEC, SessionError
+from robocal.client_sim.render import RenderAhead, RenderSpec
+from robocal.client_sim.server_process import ServerProcess
+from robocal.client_sim.sim import SimOptions, play
+from robocal.client_sim.view import verdict_text
 
 # A session whose room and walk were checked to show the robot throughout; any seed works,
 # this one makes the README's output reproducible.
@@ -45,7 +44,7 @@ class DemoOptions:
 
 
 def shipped_weights() -> Path:
-    from model.detector import DEFAULT_WEIGHTS
+    from robocal.model.detector import DEFAULT_WEIGHTS
 
     return DEFAULT_WEIGHTS
 

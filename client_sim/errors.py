@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.transforms import inv_T, rotation_angle_deg
+from robocal.geometry.transforms import inv_T, rotation_angle_deg
 
 
 @dataclass(frozen=True)

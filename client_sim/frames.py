@@ -11,7 +11,7 @@ from typing import Protocol
 
 import numpy as np
 
-from model.sensors import Sensor
+from robocal.geometry.sensors import Sensor
 
 
 @dataclass(frozen=True)

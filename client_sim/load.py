@@ -25,10 +25,8 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel
 from rich.table import Table
-from websockets.exceptions import ConnectionClosed
-
-from client_sim import wire
-from client_sim.client import (
+from robocal.client_sim import wire
+from robocal.client_sim.client import (
     DEFAULT_CODEC,
     ClientConfig,
     SessionError,
@@ -36,10 +34,12 @@ from client_sim.client import (
     close_session,
     open_session,
 )
-from client_sim.frames import SimFrame
-from client_sim.summary import Percentiles, percentiles
-from model.sensors import Sensor
-from server.protocol import Error, Result
+from robocal.client_sim.frames import SimFrame
+from robocal.client_sim.summary import Percentiles, percentiles
+from websockets.exceptions import ConnectionClosed
+
+from robocal.geometry.sensors import Sensor
+from robocal.wire.protocol import Error, Result
 
 
 @dataclass
@@ -124,12 +124,12 @@ def prepare_frames(frames: list[SimFrame], codec: str, sensor: Sensor) -> list[E
 def load_frames(opts: LoadOptions) -> tuple[list[SimFrame], Sensor, tuple[float, ...], str]:
     """The frames to send, rendered in this process (before the test) or read."""
     if opts.dataset is not None:
-        from client_sim.replay import DatasetReplay
+        from robocal.client_sim.replay import DatasetReplay
 
         src = DatasetReplay(opts.dataset, limit=opts.frames)
         frames = [src.frame(i) for i in range(src.n_frames)]
         return frames, src.sensor, src.world_up, src.description
-    from client_sim.render import LiveRenderer, RenderSpec
+    from robocal.client_sim.render import LiveRenderer, RenderSpec
 
     spec = RenderSpec(seed=opts.seed, n_frames=opts.frames, sensor=opts.sensor)
     scenario, sensor, profile = spec.make()

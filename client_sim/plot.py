@@ -5,8 +5,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from client_sim.records import FrameRecord
-from client_sim.summary import PASS_ANGLE_DEG, PASS_AT_ROBOT_M
+from robocal.client_sim.records import FrameRecord
+from robocal.client_sim.summary import PASS_ANGLE_DEG, PASS_AT_ROBOT_M
 
 
 def plot_session(records: Sequence[FrameRecord], path: str | Path, title: str = "") -> Path:

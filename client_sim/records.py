@@ -5,11 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from robocal.client_sim.errors import PoseError, calibration_error
+from robocal.client_sim.frames import Truth
 
-from client_sim.errors import PoseError, calibration_error
-from client_sim.frames import Truth
-from model.transforms import T_from_list, inv_T
-from server.protocol import Error, Result
+from robocal.geometry.transforms import T_from_list, inv_T
+from robocal.wire.protocol import Error, Result
 
 
 @dataclass

@@ -11,9 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
-from client_sim.frames import SimFrame, Truth
-from model.dataset import Dataset
+from robocal.client_sim.frames import SimFrame, Truth
+from robocal.model.dataset import Dataset
 
 
 def truth_of(extra: dict) -> Truth | None:

@@ -8,15 +8,20 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
-
-from client_sim import wire
-from client_sim.client import DEFAULT_CODEC, ClientConfig, SessionError, SessionRun, run_session
-from client_sim.frames import FrameSource
-from client_sim.plot import plot_session
-from client_sim.render import RenderAhead, RenderError, RenderSpec
-from client_sim.replay import DatasetReplay
-from client_sim.summary import SessionSummary, summarize
-from client_sim.view import SessionView, summary_table, verdict_text
+from robocal.client_sim import wire
+from robocal.client_sim.client import (
+    DEFAULT_CODEC,
+    ClientConfig,
+    SessionError,
+    SessionRun,
+    run_session,
+)
+from robocal.client_sim.frames import FrameSource
+from robocal.client_sim.plot import plot_session
+from robocal.client_sim.render import RenderAhead, RenderError, RenderSpec
+from robocal.client_sim.replay import DatasetReplay
+from robocal.client_sim.summary import SessionSummary, summarize
+from robocal.client_sim.view import SessionView, summary_table, verdict_text
 
 DEFAULT_LIVE_FRAMES = 60
 # Frames rendered before the clock starts, so that the renderer's start-up (the room, the

@@ -13,9 +13,8 @@ from collections.abc import Sequence
 
 import numpy as np
 from pydantic import BaseModel
-
-from client_sim.errors import worst_point_error
-from client_sim.records import FrameRecord
+from robocal.client_sim.errors import worst_point_error
+from robocal.client_sim.records import FrameRecord
 
 # The bar for a good calibration: at the robot, and in rotation.
 PASS_AT_ROBOT_M = 0.05

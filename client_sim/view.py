@@ -11,9 +11,8 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 from rich.text import Text
-
-from client_sim.records import FrameRecord
-from client_sim.summary import PASS_ANGLE_DEG, PASS_AT_ROBOT_M, SessionSummary
+from robocal.client_sim.records import FrameRecord
+from robocal.client_sim.summary import PASS_ANGLE_DEG, PASS_AT_ROBOT_M, SessionSummary
 
 
 def _num(v: float | None, fmt: str = ".1f") -> str:

@@ -1,4 +1,4 @@
-"""Building the client's messages (server/protocol.py's models) and reading the server's.
+"""Building the client's messages (robocal/wire/protocol.py's models) and reading the server's.
 
 Messages are built as the protocol's pydantic models, so a client message that the server
 would refuse fails here first, then packed as MessagePack maps (PROTOCOL.md).
@@ -13,10 +13,10 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from model.sensors import Sensor
-from model.transforms import T_to_list
-from server.codecs import encode_array
-from server.protocol import (
+from robocal.geometry.sensors import Sensor
+from robocal.geometry.transforms import T_to_list
+from robocal.wire.codecs import encode_array
+from robocal.wire.protocol import (
     PROTOCOL_VERSION,
     Array,
     Bye,
@@ -27,16 +27,16 @@ from server.protocol import (
     Result,
     Welcome,
 )
-from server.protocol import Sensor as WireSensor
+from robocal.wire.protocol import Sensor as WireSensor
 
 # "points": send the frame as a float32 camera-frame cloud (what the seed paper's pipeline
-# sent) rather than as depth; the others are server/codecs.py's depth codecs.
+# sent) rather than as depth; the others are robocal/wire/codecs.py's depth codecs.
 POINTS = "points"
 
 
 def check_codec(codec: str) -> str:
     """``codec`` if a client can send it; ValueError naming the choices if not."""
-    from server.codecs import CODECS
+    from robocal.wire.codecs import CODECS
 
     if codec != POINTS and codec not in CODECS:
         raise ValueError(f"unknown codec {codec!r}; choose from "

@@ -21,10 +21,9 @@ from pathlib import Path
 from fastapi import FastAPI, HTTPException
 from fastapi.responses import Response
 from fastapi.staticfiles import StaticFiles
-
-from labeler.geometry import turn_box
-from labeler.prelabel import DEFAULT_MIN_SCORE, Prelabeler, proposal_for
-from labeler.schemas import (
+from robocal.labeler.geometry import turn_box
+from robocal.labeler.prelabel import DEFAULT_MIN_SCORE, Prelabeler, proposal_for
+from robocal.labeler.schemas import (
     BoxOut,
     CornersIn,
     Counts,
@@ -40,9 +39,10 @@ from labeler.schemas import (
     TurnIn,
     Written,
 )
-from labeler.store import TOOL_NAME, LabelStore, UnknownFrame
-from model.dataset import RobotLabel
-from model.transforms import T_to_list, TransformError
+from robocal.labeler.store import TOOL_NAME, LabelStore, UnknownFrame
+from robocal.model.dataset import RobotLabel
+
+from robocal.geometry.transforms import T_to_list, TransformError
 
 STATIC = Path(__file__).parent / "static"
 

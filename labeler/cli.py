@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from model.transforms import T_to_list
+from robocal.geometry.transforms import T_to_list
 
 
 def parse_numbers(text: str, n: int, what: str) -> list[float]:
@@ -30,8 +30,8 @@ def headless(data: Path, frame: str, corners: str, front: str | None = None,
              ) -> dict[str, Any]:
     """Label one frame from 3 corners (world frame); the label is written unless dry_run.
     -> what was computed, JSON-able. Raises ValueError / KeyError (unknown frame)."""
-    from labeler.geometry import DEFAULT_CONFIG, GeometryConfig
-    from labeler.store import LabelStore, UnknownFrame
+    from robocal.labeler.geometry import DEFAULT_CONFIG, GeometryConfig
+    from robocal.labeler.store import LabelStore, UnknownFrame
 
     cfg = DEFAULT_CONFIG if max_height_m is None else GeometryConfig(max_height_m=max_height_m)
     store = LabelStore(data, cfg=cfg)

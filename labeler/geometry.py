@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.frames import unit_up
-from model.transforms import make_T
+from robocal.geometry.transforms import make_T
+from robocal.geometry.upright import unit_up
 
 ArrayLike = np.ndarray | Sequence[float] | Sequence[Sequence[float]]
 
@@ -202,7 +202,7 @@ def box_from_corners(points: np.ndarray, corners: ArrayLike,
 
 def _footprint(mid: np.ndarray, R: np.ndarray, length: float, width: float) -> np.ndarray:
     """(4,3) rectangle corners in base-frame order: front-left, back-left, back-right,
-    front-right (model.boxes.box_corners' bottom face)."""
+    front-right (robocal.geometry.boxes.box_corners' bottom face)."""
     xy = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * np.array([length / 2, width / 2])
     return mid + xy @ R[:, :2].T
 

@@ -17,11 +17,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from robocal.labeler.store import LabelStore
+from robocal.model.dataset import PROPOSED, RobotLabel
 
-from labeler.store import LabelStore
-from model.dataset import PROPOSED, RobotLabel
-from model.frames import T_world_upright
-from model.transforms import inv_T, transform_points
+from robocal.geometry.transforms import inv_T, transform_points
+from robocal.geometry.upright import T_world_upright
 
 log = logging.getLogger("robocal.label")
 
@@ -57,7 +57,7 @@ class Prelabeler:
 
     def _load(self) -> None:
         try:
-            from model.detector import Detector
+            from robocal.model.detector import Detector
 
             self._det = Detector.load(self.checkpoint, device=self.device)
             self.state = "ready"

@@ -11,11 +11,10 @@ from pathlib import Path
 
 import uvicorn
 from fastapi import FastAPI
-
-from labeler.app import create_label_app
-from labeler.geometry import DEFAULT_CONFIG, GeometryConfig
-from labeler.prelabel import DEFAULT_MIN_SCORE, Prelabeler
-from labeler.store import DEFAULT_MAX_DISPLAY_POINTS, LabelStore
+from robocal.labeler.app import create_label_app
+from robocal.labeler.geometry import DEFAULT_CONFIG, GeometryConfig
+from robocal.labeler.prelabel import DEFAULT_MIN_SCORE, Prelabeler
+from robocal.labeler.store import DEFAULT_MAX_DISPLAY_POINTS, LabelStore
 
 log = logging.getLogger("robocal.label")
 

@@ -18,17 +18,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-import robocal
-from labeler.geometry import (
+from robocal.labeler.geometry import (
     DEFAULT_CONFIG,
     CornerBox,
     GeometryConfig,
     box_from_corners,
     turn_box,
 )
-from model.dataset import LABELLED, NO_ROBOT, PROPOSED, SKIPPED, Dataset, Label, RobotLabel
-from model.transforms import transform_points
+from robocal.model.dataset import LABELLED, NO_ROBOT, PROPOSED, SKIPPED, Dataset, Label, RobotLabel
+
+import robocal
+from robocal.geometry.transforms import transform_points
 
 TOOL_SOURCE = "tool"
 TOOL_NAME = f"robocal-label/{robocal.__version__}"

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.transforms import rot_z, wrap_angle
+from robocal.geometry.transforms import rot_z, wrap_angle
 
 
 def flip_x(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

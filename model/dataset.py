@@ -22,12 +22,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from robocal.model.profiles import RobotProfile
 
-from model.boxes import box_from_T
-from model.frames import T_world_upright
-from model.profiles import RobotProfile
-from model.sensors import Sensor
-from model.transforms import T_from_list, T_to_list, inv_T, transform_points
+from robocal.geometry.boxes import box_from_T
+from robocal.geometry.sensors import Sensor
+from robocal.geometry.transforms import T_from_list, T_to_list, inv_T, transform_points
+from robocal.geometry.upright import T_world_upright
 
 FORMAT = "robocal-dataset"
 VERSION = 1

@@ -7,7 +7,7 @@
 ``detect`` also takes a list of clouds and runs them as one batch. Each cloud is subsampled to
 the config's ``infer_points`` with an RNG seeded afresh per cloud, so the same cloud always
 gives the same answer. Proposals below ``score_threshold`` are dropped, the rest go through
-oriented NMS (model.boxes.nms).
+oriented NMS (robocal.geometry.boxes.nms).
 """
 
 # ruff: noqa: E402
@@ -26,12 +26,12 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 import torch
+from robocal.model.augment import subsample
+from robocal.model.profiles import RobotProfile
+from robocal.model.train import load_checkpoint, pick_device
+from robocal.model.votenet import VoteNet, VoteNetConfig
 
-from model.augment import subsample
-from model.boxes import T_from_box, nms
-from model.profiles import RobotProfile
-from model.train import load_checkpoint, pick_device
-from model.votenet import VoteNet, VoteNetConfig
+from robocal.geometry.boxes import T_from_box, nms
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "husky_iiwa.pt"
 

@@ -19,9 +19,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from robocal.model.dataset import Dataset
 
-from model.boxes import box_iou_3d, points_in_box, yaw_error
-from model.dataset import Dataset
+from robocal.geometry.boxes import box_iou_3d, points_in_box, yaw_error
 
 FLIP_DEG = 90.0
 
@@ -191,7 +191,7 @@ def compute_metrics(results: list[FrameResult], center_base: np.ndarray) -> Metr
 def evaluate(data: str | Path, checkpoint: str | Path | None = None, device: str = "auto",
              min_points: int = 100, limit: int | None = None, progress=None) -> Metrics:
     """Run the detector over every usable frame of a dataset and score it."""
-    from model.detector import Detector
+    from robocal.model.detector import Detector
 
     det = Detector.load(checkpoint, device=device)
     ds = Dataset(data)
@@ -219,7 +219,7 @@ def evaluate(data: str | Path, checkpoint: str | Path | None = None, device: str
 
 
 def write_json(metrics: Metrics, path: str | Path, **context) -> None:
-    from model.dataset import write_atomic
+    from robocal.model.dataset import write_atomic
 
     def finite(v):  # NaN (nothing to measure) is not JSON: null
         if isinstance(v, list):

@@ -22,8 +22,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
-
-from model.dataset import _UMASK, Dataset, write_atomic
+from robocal.model.dataset import _UMASK, Dataset, write_atomic
 
 
 def mine(checkpoint: str | Path | None, roots: Sequence[str | Path], device: str = "auto",
@@ -33,7 +32,7 @@ def mine(checkpoint: str | Path | None, roots: Sequence[str | Path], device: str
     Returns {resolved root: {frame id: score}}; a frame with no detection scores 0.
     checkpoint None: the shipped weights. progress(1) after every frame looked at.
     """
-    from model.detector import Detector
+    from robocal.model.detector import Detector
 
     det = Detector.load(checkpoint, device=device)
     out: dict[str, dict[str, float]] = {}

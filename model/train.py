@@ -1,6 +1,6 @@
 """Train the robot VoteNet (model/votenet.py) on a dataset directory (model/dataset.py).
 
-    from model.train import train
+    from robocal.model.train import train
     train("data/synth", "cpu", "runs/cpu")                 # fresh run
     train("data/synth", "cpu", "runs/cpu", resume=True)    # go on from runs/cpu/last.pt
 
@@ -35,12 +35,11 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 import torch
+from robocal.model.augment import AugmentConfig, augment, subsample
+from robocal.model.dataset import Dataset
+from robocal.model.profiles import RobotProfile
+from robocal.model.votenet import VoteNet, VoteNetConfig, get_config, votenet_loss
 from torch.utils.data import DataLoader
-
-from model.augment import AugmentConfig, augment, subsample
-from model.dataset import Dataset
-from model.profiles import RobotProfile
-from model.votenet import VoteNet, VoteNetConfig, get_config, votenet_loss
 
 CHECKPOINT_FORMAT = "robocal-votenet"
 CHECKPOINT_VERSION = 1

@@ -9,7 +9,7 @@ the loss follows the paper: L = 100 L_vote + L_box + 20 L_sem.
 Shapes: B clouds, N input points, S seeds, P proposals, K ground-truth boxes (padded), C
 feature channels. Points are (B, N, 3) ``xyz``; features are channels-first (B, C, N) like the
 reference, so 1x1 convolutions are the shared MLPs. Boxes are ``[cx, cy, cz, l, w, h, yaw]``
-(model/boxes.py), yaw over the full circle.
+(robocal/geometry/boxes.py), yaw over the full circle.
 """
 
 # ruff: noqa: E402
@@ -28,8 +28,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-from model.pointops import (
+from robocal.model.pointops import (
     ball_query,
     furthest_point_sample,
     gather_points,

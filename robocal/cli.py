@@ -62,7 +62,7 @@ def synth(
     """Render synthetic headset depth frames of the robot in randomised rooms."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
-    from model.synth import SynthConfig, generate
+    from robocal.model.synth import SynthConfig, generate
 
     over: dict = {"frames_per_sequence": frames_per_sequence, "p_decoy": decoys}
     if robot_absent is not None:
@@ -121,7 +121,7 @@ def train(
     = None,
 ) -> None:
     """Train the detector on a dataset (Ctrl-C checkpoints; --resume goes on)."""
-    from model.train import train as run_train
+    from robocal.model.train import train as run_train
 
     model_over = {"heading": heading} if heading else None
     train_over = {k: v for k, v in {"iterations": iterations, "threads": threads, "lr": lr,
@@ -152,7 +152,7 @@ def eval_(
     """Score the detector: AP@0.25/0.5, recall, pose and heading errors, latency."""
     from rich.progress import Progress
 
-    from model.evaluate import evaluate, write_json
+    from robocal.model.evaluate import evaluate, write_json
 
     if threads:
         import torch
@@ -179,9 +179,9 @@ def mine(
     import numpy as np
     from rich.progress import Progress
 
-    from model.dataset import Dataset
-    from model.mining import mine as run_mine
-    from model.mining import write_scores
+    from robocal.model.dataset import Dataset
+    from robocal.model.mining import mine as run_mine
+    from robocal.model.mining import write_scores
 
     try:
         total = sum(len(Dataset(d)) for d in data)
@@ -210,7 +210,7 @@ def mix(
     = 3,
 ) -> None:
     """Mix datasets into one for training, repeating robot frames and mined hard negatives."""
-    from model.mining import build_mix, read_scores
+    from robocal.model.mining import build_mix, read_scores
 
     try:
         scores = read_scores(hard) if hard else None
@@ -227,7 +227,7 @@ def export(
     out: Annotated[Path, typer.Argument(help="Where to write the inference-only weights.")],
 ) -> None:
     """Strip a training checkpoint to inference weights (what model/weights/ ships)."""
-    from model.train import export_weights
+    from robocal.model.train import export_weights
 
     path = export_weights(checkpoint, out)
     typer.echo(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")
@@ -257,8 +257,8 @@ def serve(
     """
     from pydantic import ValidationError
 
-    from server.serve import run
-    from server.settings import Settings
+    from robocal.server.serve import run
+    from robocal.server.settings import Settings
 
     given = dict(host=host, port=port, checkpoint=checkpoint, device=device, token=token,
                  record_dir=record)
@@ -267,7 +267,7 @@ def serve(
     except ValidationError as e:
         raise typer.BadParameter(str(e)) from e
     if settings.record_dir is not None:
-        from server.recorder import check_record_dir
+        from robocal.server.recorder import check_record_dir
 
         try:
             check_record_dir(settings.record_dir)
@@ -276,7 +276,7 @@ def serve(
     if settings.checkpoint is not None and not settings.checkpoint.exists():
         raise typer.BadParameter(f"checkpoint not found: {settings.checkpoint}")
     if settings.checkpoint is None:
-        from model.detector import DEFAULT_WEIGHTS
+        from robocal.model.detector import DEFAULT_WEIGHTS
 
         if not DEFAULT_WEIGHTS.exists():
             raise typer.BadParameter(f"no shipped weights at {DEFAULT_WEIGHTS} yet: pass "
@@ -317,7 +317,7 @@ def sim(
     = None,
 ) -> None:
     """Play a simulated headset session against a server; errors against the truth, live."""
-    from client_sim.sim import SimOptions, run_sim
+    from robocal.client_sim.sim import SimOptions, run_sim
 
     opts = SimOptions(url=url, token=token, fps=fps, frames=frames, codec=codec,
                       dataset=dataset, sensor=sensor, seed=seed, plot=plot, json_out=json_out)
@@ -346,7 +346,7 @@ def load(
     = None,
 ) -> None:
     """Load-test a server: N sessions; latency percentiles, throughput, drops; exit 1 on errors."""
-    from client_sim.load import LoadOptions, report_table, run_load
+    from robocal.client_sim.load import LoadOptions, report_table, run_load
 
     console = _console()
     opts = LoadOptions(url=url, clients=clients, duration_s=duration, fps=fps, codec=codec,
@@ -375,7 +375,7 @@ def demo(
 ) -> None:
     """Start a server on loopback, stream a simulated headset to it, show the calibration
     converge; exit 0 if it ends within 5 cm (at the robot) and 2 degrees of the truth."""
-    from client_sim.demo import DemoOptions, run_demo
+    from robocal.client_sim.demo import DemoOptions, run_demo
 
     given = {k: v for k, v in {"frames": frames, "seed": seed}.items() if v is not None}
     raise typer.Exit(run_demo(DemoOptions(checkpoint=checkpoint, plot=plot, **given),
@@ -414,11 +414,11 @@ def label(
         raise typer.BadParameter(f"checkpoint not found: {checkpoint}")
     try:
         if frame is not None:
-            from labeler.cli import dumps, headless
+            from robocal.labeler.cli import dumps, headless
 
             typer.echo(dumps(headless(data, frame, corners, front, flip, dry_run, max_height)))
             return
-        from labeler.serve import make_app, run
+        from robocal.labeler.serve import make_app, run
 
         app_ = make_app(data, checkpoint, device=device, max_height_m=max_height)
     except (FileNotFoundError, KeyError, ValueError) as e:
@@ -428,7 +428,7 @@ def label(
 
 def dataset_stats(root: Path) -> dict:
     """Counts of a dataset's labels (robot visible, no robot, unlabelled)."""
-    from model.dataset import Dataset
+    from robocal.model.dataset import Dataset
 
     ds = Dataset(root)
     counts: dict[str, int] = {"frames": len(ds)}

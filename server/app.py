@@ -1,7 +1,7 @@
 """The FastAPI app: ``create_app(settings)``, its lifespan, and the HTTP endpoints.
 
-    from server.app import create_app
-    from server.settings import Settings
+    from robocal.server.app import create_app
+    from robocal.server.settings import Settings
     app = create_app(Settings(checkpoint="model.pt"))   # then serve it (server/serve.py)
 
 The lifespan starts the service (the model loads and warms up in the inference worker while
@@ -23,11 +23,14 @@ from fastapi import FastAPI, Request, WebSocket
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ValidationError
+from robocal.server import metrics as metrics_mod
+from robocal.server.prep import check_frame, predict_world_up, resolve_sensor
+from robocal.server.service import Service
+from robocal.server.settings import Settings
+from robocal.server.stream import bearer_token, stream_endpoint, token_ok
 
 import robocal
-from server import metrics as metrics_mod
-from server.prep import check_frame, predict_world_up, resolve_sensor
-from server.protocol import (
+from robocal.wire.protocol import (
     Bye,
     Error,
     ErrorCode,
@@ -43,9 +46,6 @@ from server.protocol import (
     describe_validation_error,
     dump,
 )
-from server.service import Service
-from server.settings import Settings
-from server.stream import bearer_token, stream_endpoint, token_ok
 
 log = logging.getLogger("robocal.server")
 
@@ -163,9 +163,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     "`application/msgpack`. The answer is the stream's `result` map, in the "
                     "type `Accept` names (JSON by default). Errors: 400 bad input, 401 bad "
                     "token, 413 too large, 503 not ready or overloaded (with Retry-After).\n\n"
-                    "A body from a file, for curl: `python -m server.predict_body cloud.npy > "
-                    "frame.json`, then `curl -s -H 'Content-Type: application/json' --data "
-                    "@frame.json localhost:8000/v1/predict`.",
+                    "A body from a file, for curl: `python -m robocal.server.predict_body "
+                    "cloud.npy > frame.json`, then `curl -s -H 'Content-Type: application/json' "
+                    "--data @frame.json localhost:8000/v1/predict`.",
         responses={400: {"model": HttpError}, 401: {"model": HttpError},
                    413: {"model": HttpError}, 500: {"model": HttpError},
                    503: {"model": HttpError}},

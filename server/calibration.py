@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.transforms import inv_T, make_T, rot_z, wrap_angle
+from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle
 
 # Prior noise of the two kinds of observation, which only weigh them against each other in
 # the refinement: a detection's robot position (m) and its heading (rad).

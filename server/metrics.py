@@ -16,7 +16,7 @@ from prometheus_client import (
     generate_latest,
 )
 
-from server.protocol import ErrorCode
+from robocal.wire.protocol import ErrorCode
 
 # Seconds: 1 ms to 10 s, dense where a CPU detection (100-500 ms) lands.
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4,

@@ -1,7 +1,7 @@
 """Build a POST /v1/predict JSON body from a file, for curl.
 
-    python -m server.predict_body cloud.npy > frame.json          # (N,3) float32, camera frame
-    python -m server.predict_body depth.npy --preset hl2_longthrow --codec png > frame.json
+    python -m robocal.server.predict_body cloud.npy > frame.json    # (N,3) float32, camera frame
+    python -m robocal.server.predict_body depth.npy --preset hl2_longthrow --codec png > frame.json
     curl -s -H 'Content-Type: application/json' --data @frame.json localhost:8000/v1/predict
 
 A ``.npy`` of shape (N, 3) is sent as ``points``; a 2-D uint16 one (or a 16-bit PNG) as
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from server.codecs import CODECS, encode_array
+from robocal.wire.codecs import CODECS, encode_array
 
 
 def json_array(a: np.ndarray, codec: str = "raw") -> dict[str, Any]:
@@ -50,7 +50,7 @@ def predict_body(array: np.ndarray, codec: str = "raw", sensor: dict[str, Any] |
 
 def _load(path: Path) -> np.ndarray:
     if path.suffix == ".png":
-        from server.codecs import decode_array, png_shape
+        from robocal.wire.codecs import decode_array, png_shape
 
         data = path.read_bytes()
         h, w = png_shape(data)

@@ -16,12 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.frames import CAMERA_WORLD_UP, HOLOLENS_WORLD_UP, T_world_upright, unit_up
-from model.sensors import PRESETS, Sensor, lut_from_intrinsics
-from model.transforms import T_from_list, TransformError, inv_T, transform_points
-from server.codecs import CODECS, DTYPES, CodecError, decode_array
-from server.protocol import Array, ErrorCode, Frame, PredictRequest, ProtocolError
-from server.protocol import Sensor as SensorMsg
+from robocal.geometry.sensors import PRESETS, Sensor, lut_from_intrinsics
+from robocal.geometry.transforms import T_from_list, TransformError, inv_T, transform_points
+from robocal.geometry.upright import CAMERA_WORLD_UP, HOLOLENS_WORLD_UP, T_world_upright, unit_up
+from robocal.wire.codecs import CODECS, DTYPES, CodecError, decode_array
+from robocal.wire.protocol import Array, ErrorCode, Frame, PredictRequest, ProtocolError
+from robocal.wire.protocol import Sensor as SensorMsg
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ def resolve_world_up(world_up: list[float] | None, default: tuple[float, float, 
 
 
 def resolve_sensor(spec: SensorMsg, limits: PrepLimits) -> Sensor:
-    """The protocol's Sensor -> model.sensors.Sensor with its LUT; raises ValueError."""
+    """The protocol's Sensor -> robocal.geometry.sensors.Sensor with its LUT; raises ValueError."""
     given = spec.model_fields_set
     if spec.preset is not None:
         sensor = Sensor.from_preset(spec.preset)

@@ -45,13 +45,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from robocal.model.dataset import PROPOSED, Dataset, Frame, Label, RobotLabel
+from robocal.model.profiles import RobotProfile
+from robocal.server.prep import CheckedFrame, PreparedFrame, PrepLimits
 
-from model.dataset import PROPOSED, Dataset, Frame, Label, RobotLabel
-from model.profiles import RobotProfile
-from model.sensors import Sensor
-from model.transforms import T_from_list
-from server.codecs import CodecError, decode_array
-from server.prep import CheckedFrame, PreparedFrame, PrepLimits
+from robocal.geometry.sensors import Sensor
+from robocal.geometry.transforms import T_from_list
+from robocal.wire.codecs import CodecError, decode_array
 
 log = logging.getLogger("robocal.recorder")
 

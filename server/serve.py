@@ -14,10 +14,9 @@ from types import FrameType
 
 import uvicorn
 from fastapi import FastAPI
-
-from server.app import create_app
-from server.service import Service
-from server.settings import Settings
+from robocal.server.app import create_app
+from robocal.server.service import Service
+from robocal.server.settings import Settings
 
 log = logging.getLogger("robocal.server")
 

@@ -20,14 +20,17 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from robocal.server.calibration import SessionCalibration
+from robocal.server.metrics import Metrics
+from robocal.server.prep import CheckedFrame, PrepLimits, decode_frame
+from robocal.server.recorder import RecordedFrame, Recorder, tag_prepare
+from robocal.server.settings import Settings
+from robocal.server.worker import Inference, InferenceWorker, Job, Submit, WorkerStopped
 
 import robocal
-from model.transforms import T_to_list
-from server.calibration import SessionCalibration
-from server.codecs import CODECS, decode_array, encode_array
-from server.metrics import Metrics
-from server.prep import CheckedFrame, PrepLimits, decode_frame
-from server.protocol import (
+from robocal.geometry.transforms import T_to_list
+from robocal.wire.codecs import CODECS, decode_array, encode_array
+from robocal.wire.protocol import (
     PROTOCOL_VERSION,
     Calibration,
     Detection,
@@ -40,12 +43,9 @@ from server.protocol import (
     Result,
     Timing,
 )
-from server.recorder import RecordedFrame, Recorder, tag_prepare
-from server.settings import Settings
-from server.worker import Inference, InferenceWorker, Job, Submit, WorkerStopped
 
 if TYPE_CHECKING:
-    from server.stream import StreamSession
+    from robocal.server.stream import StreamSession
 
 log = logging.getLogger("robocal.server")
 
@@ -124,8 +124,7 @@ class Service:
     def _load_model(self) -> Any:
         # Imported here: torch and the model stay out of processes that only parse settings.
         import torch
-
-        from model.detector import Detector
+        from robocal.model.detector import Detector
 
         threads = self.settings.torch_threads or os.cpu_count() or 1
         torch.set_num_threads(threads)
@@ -306,8 +305,8 @@ class Service:
                       max_points=self.settings.max_points)
 
     def info(self) -> dict[str, Any]:
-        from model.sensors import PRESETS
-        from server.codecs import CODECS
+        from robocal.geometry.sensors import PRESETS
+        from robocal.wire.codecs import CODECS
 
         return {
             "server": SERVER_NAME, "version": robocal.__version__, "protocol": PROTOCOL_VERSION,

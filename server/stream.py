@@ -26,11 +26,13 @@ from typing import Any
 
 import msgpack
 from pydantic import ValidationError
+from robocal.server.prep import check_frame, resolve_sensor, resolve_world_up
+from robocal.server.service import SERVER_NAME, Service
+from robocal.server.worker import Submit, WorkerStopped
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
-from model.sensors import Sensor
-from server.prep import check_frame, resolve_sensor, resolve_world_up
-from server.protocol import (
+from robocal.geometry.sensors import Sensor
+from robocal.wire.protocol import (
     PROTOCOL_VERSION,
     Error,
     ErrorCode,
@@ -41,8 +43,6 @@ from server.protocol import (
     describe_validation_error,
     dump,
 )
-from server.service import SERVER_NAME, Service
-from server.worker import Submit, WorkerStopped
 
 log = logging.getLogger("robocal.stream")
 

@@ -33,7 +33,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from server.metrics import Metrics
+from robocal.server.metrics import Metrics
 
 log = logging.getLogger("robocal.worker")
 

@@ -5,8 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from model.synth import SynthConfig, generate
+from robocal.model.synth import SynthConfig, generate
 
 # A seed whose 40 frames include a sequence without the robot, look-away frames and
 # distractor robots (asserted in test_synth.py, so a generator change that loses them shows).

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
+from robocal.model.profiles import load_profile
 
-from model.boxes import (
+from robocal.geometry.boxes import (
     T_from_box,
     box_corners,
     box_from_T,
@@ -12,8 +13,7 @@ from model.boxes import (
     polygon_area,
     yaw_error,
 )
-from model.profiles import load_profile
-from model.transforms import make_T, rot_z
+from robocal.geometry.transforms import make_T, rot_z
 
 BOX = np.array([1.0, 2.0, 0.62, 1.31, 0.70, 1.24, 0.4])
 

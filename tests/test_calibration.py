@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from model.transforms import inv_T, make_T, rot_z, rotation_angle_deg, rpy_to_R
-from server.calibration import (
+from robocal.server.calibration import (
     R_level,
     SessionCalibration,
     frame_T_map_world,
     fuse,
 )
+
+from robocal.geometry.transforms import inv_T, make_T, rot_z, rotation_angle_deg, rpy_to_R
 
 CENTER_BASE = np.array([0.155, 0.0, 0.62])  # husky_iiwa's box centre in the base frame
 

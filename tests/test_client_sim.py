@@ -12,22 +12,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from client_sim.client import ClientConfig, SessionError, run_session
-from client_sim.errors import calibration_error, point_error, worst_point_error
-from client_sim.frames import Truth
-from client_sim.load import LoadOptions, prepare_frames, run_load_async
-from client_sim.records import FrameRecord
-from client_sim.render import LiveRenderer, RenderAhead, RenderSpec
-from client_sim.replay import DatasetReplay
-from client_sim.summary import (
+from robocal.client_sim.client import ClientConfig, SessionError, run_session
+from robocal.client_sim.errors import calibration_error, point_error, worst_point_error
+from robocal.client_sim.frames import Truth
+from robocal.client_sim.load import LoadOptions, prepare_frames, run_load_async
+from robocal.client_sim.records import FrameRecord
+from robocal.client_sim.render import LiveRenderer, RenderAhead, RenderSpec
+from robocal.client_sim.replay import DatasetReplay
+from robocal.client_sim.summary import (
     convergence,
     fused_verdict,
     percentiles,
     send_rate,
     summarize,
 )
-from client_sim.trajectory import (
+from robocal.client_sim.trajectory import (
     HeadPath,
     Localisation,
     LocalisationConfig,
@@ -35,10 +34,11 @@ from client_sim.trajectory import (
     RobotPath,
     make_scenario,
 )
-from model.synth import SynthConfig, generate
-from model.transforms import inv_T, make_T, rot_z, yaw_of
-from server.protocol import Result
-from server.settings import Settings
+from robocal.model.synth import SynthConfig, generate
+from robocal.server.settings import Settings
+
+from robocal.geometry.transforms import inv_T, make_T, rot_z, yaw_of
+from robocal.wire.protocol import Result
 from tests.test_server_helpers import live_server, write_random_checkpoint
 
 # -- trajectories ------------------------------------------------------------------------------
@@ -347,8 +347,7 @@ def test_demo_runs_end_to_end_with_a_server_process(tmp_path: Path) -> None:
     """The demo's plumbing (server child process, renderer, stream, verdict, exit code) with
     the tiny random model: it runs and judges; only the shipped model can pass."""
     from rich.console import Console
-
-    from client_sim.demo import DemoOptions, run_demo
+    from robocal.client_sim.demo import DemoOptions, run_demo
 
     ckpt = write_random_checkpoint(tmp_path / "tiny.pt")
     console = Console(record=True, width=140)

@@ -1,11 +1,11 @@
-"""The rvl codec (server/codecs.py): Wilson's format, round trips, and hostile input."""
+"""The rvl codec (robocal/wire/codecs.py): Wilson's format, round trips, and hostile input."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from server.codecs import CODECS, CodecError, decode_array, encode_array
+from robocal.wire.codecs import CODECS, CodecError, decode_array, encode_array
 
 LIMIT = 1 << 24
 

@@ -2,11 +2,11 @@ import json
 
 import numpy as np
 import pytest
+from robocal.model.dataset import LABELLED, NO_ROBOT, PROPOSED, Dataset, Frame, Label, RobotLabel
+from robocal.model.profiles import load_profile
 
-from model.dataset import LABELLED, NO_ROBOT, PROPOSED, Dataset, Frame, Label, RobotLabel
-from model.profiles import load_profile
-from model.sensors import Sensor
-from model.transforms import make_T, rot_z
+from robocal.geometry.sensors import Sensor
+from robocal.geometry.transforms import make_T, rot_z
 
 
 @pytest.fixture

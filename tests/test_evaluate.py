@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
-
-from model.evaluate import FrameResult, average_precision, compute_metrics, match_frame
+from robocal.model.evaluate import FrameResult, average_precision, compute_metrics, match_frame
 
 CB = np.array([0.155, 0.0, 0.62])
 GT = np.array([1.0, 2.0, 0.62, 1.31, 0.7, 1.24, 0.5])
@@ -63,7 +62,7 @@ def test_metrics_errors_and_empty_frame_false_positives():
 def test_a_set_without_robots_reports_na_and_writes_valid_json(tmp_path):
     import json
 
-    from model.evaluate import write_json
+    from robocal.model.evaluate import write_json
 
     m = compute_metrics([fr([GT], [0.7], gts=()), fr([], [], gts=())], CB)
     assert m.fp_rate_empty == pytest.approx(0.5) and np.isnan(m.top1_recall)

@@ -7,17 +7,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from labeler.geometry import (
+from robocal.labeler.geometry import (
     GeometryConfig,
     box_from_corners,
     box_outline,
     right_angle_corner,
     turn_box,
 )
-from model.boxes import box_corners, box_from_T, box_iou_3d
-from model.frames import R_zup_from_yup, T_world_upright
-from model.transforms import inv_T, make_T, rot_z, transform_points, yaw_of
+
+from robocal.geometry.boxes import box_corners, box_from_T, box_iou_3d
+from robocal.geometry.transforms import inv_T, make_T, rot_z, transform_points, yaw_of
+from robocal.geometry.upright import R_zup_from_yup, T_world_upright
 from tests.test_label_helpers import (
     CENTER_BASE,
     SIZE,
@@ -175,7 +175,7 @@ def test_turn_box_flips_and_turns_about_the_box() -> None:
 
 
 def test_outline_matches_model_boxes() -> None:
-    """box_outline in the world = model.boxes.box_corners of the upright box, carried back."""
+    """box_outline in the world = geometry.boxes.box_corners of the upright box, carried back."""
     T = truth_pose(-0.8)
     T_wc = make_T(np.eye(3), (0.0, 0.0, 0.0))
     T_wc[:3, :3] = R_zup_from_yup().T @ rot_z(0.3) @ np.array([[1, 0, 0], [0, 0, 1],
@@ -191,7 +191,7 @@ def test_outline_matches_model_boxes() -> None:
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Two frames of the real renderer, without sensor artefacts (the geometry alone)."""
-    from model.synth import SynthConfig, generate
+    from robocal.model.synth import SynthConfig, generate
 
     out = tmp_path_factory.mktemp("labelsynth") / "ds"
     generate(out, 2, seed=0, workers=1, cfg=SynthConfig(frames_per_sequence=2,
@@ -202,7 +202,7 @@ def rendered(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_rendered_frame_box_from_its_true_corners(rendered: Path) -> None:
     """On the renderer's depth the box's footprint and heading are exact; its height is the
     highest visible robot point (the profile's box is measured from the meshes)."""
-    from model.dataset import Dataset
+    from robocal.model.dataset import Dataset
 
     ds = Dataset(rendered)
     for fid in ds.ids:

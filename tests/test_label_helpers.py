@@ -11,12 +11,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from robocal.model.dataset import Dataset, Frame
+from robocal.model.profiles import load_profile
 
-from model.dataset import Dataset, Frame
-from model.frames import R_zup_from_yup
-from model.profiles import load_profile
-from model.sensors import Sensor
-from model.transforms import inv_T, make_T, rot_z, transform_points
+from robocal.geometry.sensors import Sensor
+from robocal.geometry.transforms import inv_T, make_T, rot_z, transform_points
+from robocal.geometry.upright import R_zup_from_yup
 
 # husky_iiwa's box in its base frame (ROBOT.md).
 BOX_MIN = np.array([-0.50, -0.35, 0.0])
@@ -34,7 +34,7 @@ def truth_pose(yaw: float, origin=(2.0, FLOOR_Y, 3.5), up: str = "y") -> np.ndar
 
 def base_corners(T: np.ndarray) -> np.ndarray:
     """(4,3) bottom corners of the box in the world: front-left, back-left, back-right,
-    front-right (model.boxes.box_corners' order)."""
+    front-right (robocal.geometry.boxes.box_corners' order)."""
     xy = [(BOX_MAX[0], BOX_MAX[1]), (BOX_MIN[0], BOX_MAX[1]), (BOX_MIN[0], BOX_MIN[1]),
           (BOX_MAX[0], BOX_MIN[1])]
     return transform_points(T, np.array([[x, y, 0.0] for x, y in xy]))

@@ -11,8 +11,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
-
-from model import pointops as po
+from robocal.model import pointops as po
 
 # ------------------------------------------------------------------------------------------
 # brute-force references (float32 arithmetic in the reference kernels' order)

@@ -8,15 +8,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from robocal.model.dataset import Dataset
+from robocal.server.prep import PrepLimits, check_frame, resolve_sensor
+from robocal.server.recorder import Recorder, check_record_dir
 
-from model.dataset import Dataset
-from model.sensors import Sensor
-from model.transforms import T_to_list
-from server.codecs import encode_array
-from server.prep import PrepLimits, check_frame, resolve_sensor
-from server.protocol import Detection, Frame
-from server.protocol import Sensor as SensorMsg
-from server.recorder import Recorder, check_record_dir
+from robocal.geometry.sensors import Sensor
+from robocal.geometry.transforms import T_to_list
+from robocal.wire.codecs import encode_array
+from robocal.wire.protocol import Detection, Frame
+from robocal.wire.protocol import Sensor as SensorMsg
 from tests.test_label_helpers import look_at
 
 LIMITS = PrepLimits(max_points=512 * 512, max_array_bytes=512 * 512 * 12)
@@ -24,7 +24,7 @@ UP = np.array([0.0, 1.0, 0.0])
 
 
 def profile():
-    from model.profiles import load_profile
+    from robocal.model.profiles import load_profile
 
     return load_profile("husky_iiwa")
 

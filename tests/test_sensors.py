@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from model.sensors import PRESETS, Sensor, depth_to_points, lut_from_intrinsics
+from robocal.geometry.sensors import PRESETS, Sensor, depth_to_points, lut_from_intrinsics
 
 
 def reference_points(depth, lut, unit, kind, min_m, max_m):

@@ -22,11 +22,11 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
+from robocal.model.dataset import Dataset
+from robocal.server.settings import Settings
 
-from model.dataset import Dataset
-from model.transforms import T_from_list, T_to_list, inv_T, rotation_angle_deg
-from server.codecs import encode_array
-from server.settings import Settings
+from robocal.geometry.transforms import T_from_list, T_to_list, inv_T, rotation_angle_deg
+from robocal.wire.codecs import encode_array
 from tests.test_server_helpers import (
     Client,
     LiveServer,
@@ -273,7 +273,7 @@ def test_predict_json_and_msgpack_match_the_stream(server: LiveServer, ds: Datas
     pts = scene()
     ref = run(streamed({"world_up": [0, -1, 0]}, dict(points_msg(pts, 0), t=0.0)))
     np.save(tmp_path / "cloud.npy", pts)
-    body_json = subprocess.run([sys.executable, "-m", "server.predict_body",
+    body_json = subprocess.run([sys.executable, "-m", "robocal.server.predict_body",
                                 str(tmp_path / "cloud.npy"), "--codec", "zstd"],
                                check=True, capture_output=True, text=True).stdout
     (tmp_path / "frame.json").write_text(body_json)
@@ -573,7 +573,7 @@ def test_eight_sessions_at_5hz(server: LiveServer, ds: Dataset) -> None:
 
 
 def _shipped_weights() -> Path:
-    from model.detector import DEFAULT_WEIGHTS
+    from robocal.model.detector import DEFAULT_WEIGHTS
 
     return DEFAULT_WEIGHTS
 
@@ -591,7 +591,7 @@ def test_fused_calibration_accuracy_with_the_shipped_model(tmp_path: Path) -> No
     world's origin, which the synthetic sequences put up to ~28 m away, where every 0.1
     degree of yaw is 5 cm.
     """
-    from model.synth import SynthConfig, generate
+    from robocal.model.synth import SynthConfig, generate
 
     n = 20
     cfg = SynthConfig(frames_per_sequence=n, p_robot_absent=0.0, p_look_away=0.0,

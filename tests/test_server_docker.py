@@ -10,8 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-
-from server.settings import Settings
+from robocal.server.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -53,7 +52,7 @@ def check_command(argv: list[str]) -> None:
 
 
 def app_routes() -> set[str]:
-    from server.app import create_app
+    from robocal.server.app import create_app
 
     return {getattr(r, "path", "") for r in create_app(Settings()).routes}
 
@@ -80,12 +79,11 @@ def test_dockerfile(name: str) -> None:
             for src in sources:
                 assert (ROOT / src).exists(), f"{name} copies {src}, which is not in the repo"
     # every package the project installs is copied
-    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
-        "packages"]["find"]["include"]
+    folders = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "package-dir"].values()
     copied = {v.split()[0] for k, v in ins if k == "COPY"}
-    for pkg in include:
-        if (ROOT / pkg.rstrip("*")).is_dir():
-            assert pkg.rstrip("*") in copied, pkg
+    for folder in folders:
+        assert folder in copied, folder
     ignore = (DOCKER / f"{name}.dockerignore").read_text()
     for src in copied:
         assert f"!{src}" in ignore, f"{src} is copied but its .dockerignore leaves it out"

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from robocal.server.prep import PrepLimits, check_frame, decode_frame, resolve_sensor
 
-from model.frames import R_zup_from_yup
-from model.sensors import PRESETS, Sensor, lut_from_intrinsics
-from model.transforms import T_to_list, make_T, rot_y
-from server.codecs import encode_array
-from server.prep import PrepLimits, check_frame, decode_frame, resolve_sensor
-from server.protocol import ErrorCode, Frame, ProtocolError
-from server.protocol import Sensor as SensorMsg
+from robocal.geometry.sensors import PRESETS, Sensor, lut_from_intrinsics
+from robocal.geometry.transforms import T_to_list, make_T, rot_y
+from robocal.geometry.upright import R_zup_from_yup
+from robocal.wire.codecs import encode_array
+from robocal.wire.protocol import ErrorCode, Frame, ProtocolError
+from robocal.wire.protocol import Sensor as SensorMsg
 
 LIMITS = PrepLimits(max_points=512 * 512, max_array_bytes=512 * 512 * 12)
 UP = np.array([0.0, 1.0, 0.0])

@@ -12,9 +12,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from server.metrics import Metrics
-from server.worker import InferenceWorker, Job, Submit, WorkerStopped
+from robocal.server.metrics import Metrics
+from robocal.server.worker import InferenceWorker, Job, Submit, WorkerStopped
 
 
 @dataclass

@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
 
-from model.frames import T_world_upright
-from model.transforms import (
+from robocal.geometry.transforms import (
     T_from_list,
     T_to_list,
     TransformError,
@@ -15,6 +14,7 @@ from model.transforms import (
     transform_points,
     validate_T,
 )
+from robocal.geometry.upright import T_world_upright
 
 
 def random_T(rng):

@@ -16,14 +16,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
-
-from model.boxes import T_from_box
-from model.dataset import NO_ROBOT, Dataset, Frame, Label, RobotLabel
-from model.frames import R_zup_from_yup
-from model.profiles import load_profile
-from model.sensors import Sensor
-from model.transforms import make_T, rot_z
-from model.votenet import (
+from robocal.model.dataset import NO_ROBOT, Dataset, Frame, Label, RobotLabel
+from robocal.model.profiles import load_profile
+from robocal.model.votenet import (
     CPU,
     PAPER,
     VoteNet,
@@ -33,6 +28,11 @@ from model.votenet import (
     get_config,
     votenet_loss,
 )
+
+from robocal.geometry.boxes import T_from_box
+from robocal.geometry.sensors import Sensor
+from robocal.geometry.transforms import make_T, rot_z
+from robocal.geometry.upright import R_zup_from_yup
 
 torch.set_num_threads(2)
 
@@ -221,7 +221,7 @@ def _wrap(a: torch.Tensor) -> torch.Tensor:
 
 
 def test_loss_falls_when_training(tmp_path: Path) -> None:
-    from model.train import train
+    from robocal.model.train import train
 
     make_dataset(tmp_path / "data", 6, seed=0)
     res = train(tmp_path / "data", "cpu", tmp_path / "run", device="cpu", num_workers=0,
@@ -247,14 +247,14 @@ def _tiny_overrides() -> dict:
 
 
 def _no_aug():
-    from model.augment import AugmentConfig
+    from robocal.model.augment import AugmentConfig
 
     return AugmentConfig(flip_x=0, flip_y=0, rotate_deg=0, scale_min=1, scale_max=1)
 
 
 def test_resume_and_checkpoint_round_trip(tmp_path: Path) -> None:
-    from model.detector import Detector
-    from model.train import load_checkpoint, train
+    from robocal.model.detector import Detector
+    from robocal.model.train import load_checkpoint, train
 
     make_dataset(tmp_path / "data", 4, seed=1)
     kw = dict(device="cpu", num_workers=0, model_overrides=_tiny_overrides(), progress=False,
@@ -287,7 +287,7 @@ def test_resume_and_checkpoint_round_trip(tmp_path: Path) -> None:
 
 
 def test_detect_sorted_and_consistent(tmp_path: Path) -> None:
-    from model.detector import Detection, Detector
+    from robocal.model.detector import Detection, Detector
 
     torch.manual_seed(0)
     profile = load_profile("husky_iiwa")
@@ -313,7 +313,7 @@ def test_detect_sorted_and_consistent(tmp_path: Path) -> None:
 
 
 def test_detector_default_weights_missing(tmp_path: Path, monkeypatch) -> None:
-    import model.detector as detector
+    import robocal.model.detector as detector
 
     missing = tmp_path / "nope.pt"
     monkeypatch.setattr(detector, "DEFAULT_WEIGHTS", missing)
@@ -328,7 +328,7 @@ def test_get_config_overrides() -> None:
 
 
 def test_fine_tune_starts_from_the_given_weights(tmp_path: Path) -> None:
-    from model.train import train
+    from robocal.model.train import train
 
     make_dataset(tmp_path / "data", 4, seed=2)
     kw = dict(device="cpu", num_workers=0, model_overrides=_tiny_overrides(), progress=False)

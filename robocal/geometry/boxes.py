@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.transforms import make_T, rot_z, wrap_angle, yaw_of
+from robocal.geometry.transforms import make_T, rot_z, wrap_angle, yaw_of
 
 
 def box_corners(box: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""server/codecs.py: round trips, and decoders that refuse inconsistent or hostile input."""
+"""robocal/wire/codecs.py: round trips, and decoders that refuse inconsistent or hostile input."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import png
 import pytest
 import zstandard
 
-from server import codecs
-from server.codecs import CODECS, CodecError, decode_array, encode_array
+from robocal.wire import codecs
+from robocal.wire.codecs import CODECS, CodecError, decode_array, encode_array
 
 LIMIT = 1 << 24
 

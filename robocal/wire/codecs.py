@@ -4,7 +4,7 @@ An array on the wire is ``{"dtype", "shape", "codec", "data"}``, little-endian, 
 (PROTOCOL.md). Each codec is one entry of ``CODECS``; adding one is writing its encoder and
 decoder and calling ``register`` (as ``rvl`` was). Clients build messages with ``encode_array``:
 
-    from server.codecs import encode_array
+    from robocal.wire.codecs import encode_array
     msg = {"type": "frame", "seq": 0, "t": 0.0, "depth": encode_array(depth, "zstd"), ...}
 
 Decoders never trust the sender: the output size is fixed by dtype and shape before any

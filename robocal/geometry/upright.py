@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from model.transforms import make_T
+from robocal.geometry.transforms import make_T
 
 HOLOLENS_WORLD_UP = (0.0, 1.0, 0.0)
 # Without T_world_camera the world is the camera frame, whose y points down (OpenCV).
