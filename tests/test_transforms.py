@@ -85,3 +85,26 @@ def test_upright_frame_of_a_level_camera():
     R_wc = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # camera x=world x, y=down, z=-z
     T_wu = T_world_upright(make_T(R_wc, [0, 1.6, 0]), (0, 1, 0))
     np.testing.assert_allclose(T_wu[:3, :3], [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-12)
+
+
+def test_detection_to_world_and_back_recovers_the_truth():
+    from robocal.geometry.boxes import T_from_box
+    from robocal.geometry.upright import detection_to_world, label_to_upright
+
+    rng = np.random.default_rng(5)
+    center_base, size = np.array([0.1, 0.0, 0.4]), np.array([1.0, 0.7, 1.1])
+    for _ in range(20):
+        # ground truth in the world: a robot standing on the floor (y up), yawed at random
+        T_wb = make_T(rot_x(-np.pi / 2) @ rot_z(rng.uniform(-3, 3)),
+                      [rng.normal(), 0.0, rng.normal()])
+        center_w = T_wb[:3, :3] @ center_base + T_wb[:3, 3]
+        T_wu = T_world_upright(random_T(rng), (0, 1, 0))
+        box = label_to_upright(T_wu, T_wb, center_w, size)
+        np.testing.assert_allclose(box[3:6], size)
+        # what the detector would report for that box, mapped back, is the truth
+        T_ub = T_from_box(box, center_base)
+        T_wb2, center_w2 = detection_to_world(T_wu, T_ub, box[:3], box[3:6])
+        np.testing.assert_allclose(T_wb2, T_wb, atol=1e-9)
+        np.testing.assert_allclose(center_w2, center_w, atol=1e-9)
+    with pytest.raises(ValueError, match="3-vector"):
+        detection_to_world(np.eye(4), np.eye(4), np.zeros(3), np.zeros(2))

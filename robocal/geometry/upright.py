@@ -12,7 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from robocal.geometry.transforms import make_T
+from robocal.geometry.boxes import box_from_T
+from robocal.geometry.transforms import inv_T, make_T, transform_points
 
 HOLOLENS_WORLD_UP = (0.0, 1.0, 0.0)
 # Without T_world_camera the world is the camera frame, whose y points down (OpenCV).
@@ -45,6 +46,40 @@ def T_world_upright(T_world_camera: np.ndarray, world_up: Sequence[float]) -> np
         y = np.cross(z, right / np.linalg.norm(right))
     x = np.cross(y, z)
     return make_T(np.stack([x, y, z], axis=1), T_world_camera[:3, 3])
+
+
+def detection_to_world(T_world_upright: np.ndarray, T_upright_base: np.ndarray,
+                       center_upright: np.ndarray, size: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """A detection in the upright frame -> the robot's base pose and box centre in the world.
+
+    T_world_upright: (4,4) the frame the detector ran in (``T_world_upright()``).
+    T_upright_base:  (4,4) the detected base pose in it.
+    center_upright:  (3,) the box centre in it (``box[:3]``).
+    size:            (3,) the box's full extents; a rigid map leaves them as they are, so they
+                     are only checked here, and taken so that a call reads like its inverse.
+    Returns (T_world_base (4,4), center_world (3,)), float64.
+    """
+    if np.shape(size) != (3,):
+        raise ValueError(f"size must be a 3-vector, got shape {np.shape(size)}")
+    T_world_base = T_world_upright @ T_upright_base
+    center_world = T_world_upright[:3, :3] @ np.asarray(center_upright)[:3] + T_world_upright[:3, 3]
+    return T_world_base, center_world
+
+
+def label_to_upright(T_world_upright: np.ndarray, T_world_base: np.ndarray,
+                     center_world: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """A labelled robot in the world -> its (7,) box in the upright frame (the inverse).
+
+    T_world_base: (4,4) the labelled base pose; center_world: (3,) its box centre; size: (3,)
+    its full extents. The box's yaw is the base's yaw in the upright frame and its centre the
+    labelled centre (not the profile's), so a label whose box is off the profile's keeps it.
+    Returns ``[cx, cy, cz, l, w, h, yaw]``, float64.
+    """
+    T_upright_world = inv_T(T_world_upright)
+    box = box_from_T(T_upright_world @ T_world_base, np.zeros(3), size)
+    box[:3] = transform_points(T_upright_world, np.asarray(center_world)[None])[0]
+    return box
 
 
 def R_zup_from_yup() -> np.ndarray:
