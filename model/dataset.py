@@ -24,10 +24,9 @@ from typing import Any
 import numpy as np
 from robocal.model.profiles import RobotProfile
 
-from robocal.geometry.boxes import box_from_T
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import T_from_list, T_to_list, inv_T, transform_points
-from robocal.geometry.upright import T_world_upright
+from robocal.geometry.upright import T_world_upright, label_to_upright
 
 FORMAT = "robocal-dataset"
 VERSION = 1
@@ -109,7 +108,12 @@ class Label:
 
 
 @dataclass
-class Frame:
+class DepthFrame:
+    """One recorded or rendered depth frame: the image (or points), the camera pose, time.
+
+    Not a coordinate frame (robocal.geometry.upright), nor the protocol's frame message.
+    """
+
     id: str
     T_world_camera: np.ndarray  # (4,4)
     t: float  # seconds, sensor clock
@@ -126,6 +130,10 @@ class Frame:
         if self.depth is None:
             raise ValueError(f"frame {self.id} has neither depth nor points")
         return sensor.points(self.depth)
+
+
+# The old name: server/recorder.py and tests/test_label_helpers.py import it.
+Frame = DepthFrame
 
 
 @dataclass
@@ -177,12 +185,12 @@ class Dataset:
     def refresh(self) -> None:
         self.ids = sorted(p.stem for p in (self.root / "frames").glob("*.npz"))
 
-    def frame(self, i: int | str) -> Frame:
+    def frame(self, i: int | str) -> DepthFrame:
         fid = self.ids[i] if isinstance(i, int) else i
         with np.load(self.root / "frames" / f"{fid}.npz") as z:
             get = lambda k: z[k] if k in z.files else None  # noqa: E731
             T_mb = get("T_map_base")
-            return Frame(id=fid, T_world_camera=z["T_world_camera"].astype(np.float64),
+            return DepthFrame(id=fid, T_world_camera=z["T_world_camera"].astype(np.float64),
                          t=float(z["t"]), sequence=str(z["sequence"]), depth=get("depth"),
                          points=get("points"),
                          T_map_base=None if T_mb is None else T_mb.astype(np.float64),
@@ -195,7 +203,7 @@ class Dataset:
             return None
         return Label.from_json(json.loads(path.read_text()))
 
-    def write_frame(self, frame: Frame) -> None:
+    def write_frame(self, frame: DepthFrame) -> None:
         arrays: dict[str, Any] = {"T_world_camera": frame.T_world_camera,
                                   "t": np.float64(frame.t), "sequence": np.str_(frame.sequence)}
         for k in ("depth", "points", "T_map_base", "robot_mask"):
@@ -208,7 +216,7 @@ class Dataset:
         data = json.dumps(label.to_json(), indent=1).encode()
         write_atomic(self.root / "labels" / f"{fid}.json", data)
 
-    def sample(self, i: int | str, frame: Frame | None = None,
+    def sample(self, i: int | str, frame: DepthFrame | None = None,
                label: Label | None = None) -> Sample:
         """Upright points and boxes of a frame (its label's robots; none if unlabelled).
 
@@ -217,17 +225,14 @@ class Dataset:
         frame = frame or self.frame(i)
         label = label if label is not None else self.label(frame.id)
         T_wu = T_world_upright(frame.T_world_camera, self.world_up)
-        T_uw = inv_T(T_wu)
-        pts = transform_points(T_uw @ frame.T_world_camera, frame.camera_points(self.sensor))
-        boxes = []
-        for r in label.robots if label is not None else []:
-            box = box_from_T(T_uw @ r.T_world_base, np.zeros(3), r.size)
-            box[:3] = transform_points(T_uw, r.center[None])[0]
-            boxes.append(box)
+        pts = transform_points(inv_T(T_wu) @ frame.T_world_camera,
+                               frame.camera_points(self.sensor))
+        boxes = [label_to_upright(T_wu, r.T_world_base, r.center, r.size)
+                 for r in (label.robots if label is not None else [])]
         return Sample(points=pts.astype(np.float32), boxes=np.asarray(boxes).reshape(-1, 7),
                       T_world_upright=T_wu)
 
-    def __iter__(self) -> Iterator[Frame]:
+    def __iter__(self) -> Iterator[DepthFrame]:
         for fid in self.ids:
             yield self.frame(fid)
 

@@ -10,27 +10,21 @@ gives the same answer. Proposals below ``score_threshold`` are dropped, the rest
 oriented NMS (robocal.geometry.boxes.nms).
 """
 
-# ruff: noqa: E402
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, overload
 
-# Before torch's first import: torch's and numba's OpenMP runtimes share the cores, and idle
-# threads that spin (the default) starve the busy ones; passive waiting measured ~5x faster
-# training steps on 2 cores. Has no effect if torch was imported already.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 import numpy as np
 import torch
 from robocal.model.augment import subsample
+from robocal.model.checkpoint import load_checkpoint, pick_device
 from robocal.model.profiles import RobotProfile
-from robocal.model.train import load_checkpoint, pick_device
 from robocal.model.votenet import VoteNet, VoteNetConfig
 
+from robocal.errors import UsageError
 from robocal.geometry.boxes import T_from_box, nms
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "husky_iiwa.pt"
@@ -57,22 +51,21 @@ class Detector:
 
     @classmethod
     def load(cls, checkpoint: str | Path | None = None, device: str = "auto") -> Detector:
-        """A checkpoint written by model.train (None: the shipped default weights)."""
+        """A checkpoint written by model.train (None: the shipped default weights).
+
+        UsageError (one line) for a missing file or one that is not a detector checkpoint.
+        """
         path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS
-        if not path.exists():
-            hint = " (no default weights shipped yet: train one with model.train)" \
-                if checkpoint is None else ""
-            raise FileNotFoundError(f"detector checkpoint not found: {path}{hint}")
+        if checkpoint is None and not path.exists():
+            raise UsageError(f"detector checkpoint not found: {path} (no default weights "
+                             "shipped yet: train one with robocal train)")
         dev = pick_device(device)
         model, ckpt = load_checkpoint(path, dev)
-        return cls(model, RobotProfile.from_dict(ckpt["profile"]), str(dev), ckpt.get("meta"))
-
-    def prepare(self, points: np.ndarray, n: int | None = None) -> np.ndarray:
-        """One cloud -> (n,3) float32: finite points, deterministically subsampled."""
-        pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-        pts = pts[np.isfinite(pts).all(axis=1)]
-        n = n or self.cfg.infer_points or len(pts)
-        return subsample(pts, n, np.random.default_rng(self.cfg.infer_seed))
+        try:
+            profile = RobotProfile.from_dict(ckpt["profile"])
+        except ValueError as e:
+            raise UsageError(f"{path}: {e}") from e
+        return cls(model, profile, str(dev), ckpt.get("meta"))
 
     @overload
     def detect(self, points: np.ndarray) -> list[Detection]: ...
@@ -92,7 +85,7 @@ class Detector:
             # Without infer_points (the paper tests whole clouds) pad to the largest cloud
             # with repeats of each cloud's own points.
             n = self.cfg.infer_points or max(len(finite[i]) for i in todo)
-            # finite already: subsample as prepare() does, without filtering a second time
+            # A generator seeded afresh per cloud: the same cloud always gives the same answer.
             seed = self.cfg.infer_seed
             xyz = np.stack([subsample(finite[i], n, np.random.default_rng(seed))
                             for i in todo])  # (B,n,3)

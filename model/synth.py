@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from robocal.model.dataset import LABELLED, NO_ROBOT, Dataset, Frame, Label, RobotLabel
+from robocal.model.dataset import LABELLED, NO_ROBOT, Dataset, DepthFrame, Label, RobotLabel
 from robocal.model.profiles import RobotProfile, load_profile
 
 from robocal.geometry.sensors import Sensor
@@ -510,7 +510,7 @@ def add_decoy(scene: Scene, T_map_base: np.ndarray, rng: np.random.Generator) ->
 
 def render_sequence(
     scene: Scene, seq_index: int, seed: int, n_frames: int, first_frame: int,
-) -> Iterator[tuple[Frame, Label]]:
+) -> Iterator[tuple[DepthFrame, Label]]:
     """Render one sequence; yields (frame, label) in frame order."""
     cfg, sensor, profile = scene.cfg, scene.sensor, scene.profile
     rng = np.random.default_rng([seed, seq_index])
@@ -534,9 +534,9 @@ def render_sequence(
                        [*rng.normal(0, cfg.loc_sigma_m, size=2), 0.0])
         T_map_base_reported = T_map_base @ noise
         T_world_camera = T_world_map @ plan.camera_poses[k]
-        frame = Frame(id=f"{first_frame + k:06d}", T_world_camera=T_world_camera,
-                      t=plan.times[k], sequence=sequence, depth=depth,
-                      T_map_base=T_map_base_reported, robot_mask=robot_mask)
+        frame = DepthFrame(id=f"{first_frame + k:06d}", T_world_camera=T_world_camera,
+                           t=plan.times[k], sequence=sequence, depth=depth,
+                           T_map_base=T_map_base_reported, robot_mask=robot_mask)
         truth = {"T_map_world": plan.T_map_world.reshape(16).tolist(),
                  "T_map_base": T_map_base.reshape(16).tolist()}
         extra = {"visible_points": visible, "truth": truth, "scene": counts, **plan.extra}

@@ -14,13 +14,11 @@ sample's subsampling and augmentation. So a run is reproducible whatever num_wor
 resumed run sees exactly the batches the interrupted one would have seen.
 """
 
-# ruff: noqa: E402
 from __future__ import annotations
 
 import json
 import math
 import os
-import platform
 import signal
 import time
 from collections import defaultdict
@@ -28,21 +26,21 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-# Before torch's first import: torch's and numba's OpenMP runtimes share the cores, and idle
-# threads that spin (the default) starve the busy ones; passive waiting measured ~5x faster
-# training steps on 2 cores. Has no effect if torch was imported already.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 import numpy as np
 import torch
 from robocal.model.augment import AugmentConfig, augment, subsample
+from robocal.model.checkpoint import (  # noqa: F401  export_weights: robocal/cli.py's name
+    export_weights,
+    make_checkpoint,
+    pick_device,
+    read_checkpoint,
+    save_atomic,
+)
 from robocal.model.dataset import Dataset
-from robocal.model.profiles import RobotProfile
+from robocal.model.plot import plot_losses
 from robocal.model.votenet import VoteNet, VoteNetConfig, get_config, votenet_loss
 from torch.utils.data import DataLoader
 
-CHECKPOINT_FORMAT = "robocal-votenet"
-CHECKPOINT_VERSION = 1
 VAL_EPOCH = 2**30  # the epoch key of validation samples (no epoch reaches it)
 
 # -----------------------------------------------------------------------------------------
@@ -186,74 +184,7 @@ def epoch_batches(n: int, batch_size: int, epoch: int, seed: int) -> list[list[t
 
 
 # -----------------------------------------------------------------------------------------
-# Checkpoints
-
-
-def save_atomic(obj: dict[str, Any], path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def make_checkpoint(model: VoteNet, tcfg: TrainConfig, profile: RobotProfile, state: dict,
-                    optimizer: torch.optim.Optimizer | None = None,
-                    scheduler: Schedule | None = None,
-                    ) -> dict[str, Any]:
-    """Everything to rebuild the model (config, profile, weights) and to resume training."""
-    ckpt: dict[str, Any] = {
-        "format": CHECKPOINT_FORMAT,
-        "version": CHECKPOINT_VERSION,
-        "config": model.cfg.to_dict(),
-        "train_config": tcfg.to_dict(),
-        "profile": profile.to_dict(),
-        "model": model.state_dict(),
-        "meta": {**state, "torch": str(torch.__version__), "host": platform.node(),
-                 "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S")},
-        "rng": {"torch": torch.get_rng_state()},
-    }
-    if torch.cuda.is_available():
-        ckpt["rng"]["cuda"] = torch.cuda.get_rng_state_all()
-    if optimizer is not None:
-        ckpt["optimizer"] = optimizer.state_dict()
-    if scheduler is not None:
-        ckpt["scheduler"] = scheduler.state_dict()
-    return ckpt
-
-
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
-                    ) -> tuple[VoteNet, dict[str, Any]]:
-    """A checkpoint -> (model in eval mode on device, the checkpoint dict)."""
-    # weights_only: a checkpoint holds only tensors and plain containers, so never unpickle
-    # code from a file someone sent.
-    ckpt = torch.load(path, map_location=device, weights_only=True)
-    if ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
-    model = VoteNet(VoteNetConfig.from_dict(ckpt["config"])).to(device)
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), ckpt
-
-
-def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
-    """Strip a training checkpoint to what inference needs (no optimiser state): to ship."""
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    for k in ("optimizer", "scheduler", "rng"):
-        ckpt.pop(k, None)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_atomic(ckpt, out)
-    return out
-
-
-# -----------------------------------------------------------------------------------------
 # Helpers
-
-
-def pick_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("device='cuda' but CUDA is not available")
-    return torch.device(device)
 
 
 def set_bn_momentum(model: torch.nn.Module, momentum: float) -> None:
@@ -306,40 +237,6 @@ class Schedule:
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
         self.iteration, self.seconds = int(d["iteration"]), float(d["seconds"])
-
-
-def plot_losses(metrics_path: Path, out_png: Path) -> None:
-    """loss.png: total and per-term training loss, and val loss, against iterations."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    if not metrics_path.exists():
-        return
-    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
-    tr = [r for r in rows if r.get("kind") == "train"]
-    va = [r for r in rows if r.get("kind") == "val"]
-    if not tr:
-        return
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    it = [r["iteration"] for r in tr]
-    axes[0].plot(it, [r["loss"] for r in tr], label="train", lw=1)
-    if va:
-        axes[0].plot([r["iteration"] for r in va], [r["loss"] for r in va], "o-", label="val")
-    axes[0].set(xlabel="iteration", ylabel="loss", yscale="log", title="total loss")
-    axes[0].legend()
-    cfg = tr[-1].get("weights", {})
-    for k in ("vote", "sem", "center", "heading", "size"):
-        w = cfg.get(k, 1.0)
-        axes[1].plot(it, [r[k] * w for r in tr], label=f"{w:g} x {k}", lw=1)
-    axes[1].set(xlabel="iteration", yscale="log", title="weighted terms (train)")
-    axes[1].legend()
-    fig.tight_layout()
-    tmp = out_png.with_name(f".{out_png.stem}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, out_png)
 
 
 @torch.no_grad()
@@ -432,7 +329,7 @@ def train(
     profile = ds.profile
     ckpt: dict[str, Any] | None = None
     if resume and last_path.exists():
-        ckpt = torch.load(last_path, map_location="cpu", weights_only=True)
+        ckpt = read_checkpoint(last_path)
         cfg = VoteNetConfig.from_dict(ckpt["config"])
         tcfg = TrainConfig.from_dict(ckpt["train_config"])
         # What may change on resume is only what sets the speed: loader workers, threads.
@@ -447,7 +344,7 @@ def train(
         if last_path.exists():
             raise FileExistsError(f"{last_path} exists: pass resume=True, or another out_dir")
         if init_from is not None:
-            init = torch.load(init_from, map_location="cpu", weights_only=True)
+            init = read_checkpoint(init_from)
             cfg = replace(VoteNetConfig.from_dict(init["config"]), **(model_overrides or {}))
         else:
             cfg = get_config(config_name,

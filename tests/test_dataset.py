@@ -2,7 +2,15 @@ import json
 
 import numpy as np
 import pytest
-from robocal.model.dataset import LABELLED, NO_ROBOT, PROPOSED, Dataset, Frame, Label, RobotLabel
+from robocal.model.dataset import (
+    LABELLED,
+    NO_ROBOT,
+    PROPOSED,
+    Dataset,
+    DepthFrame,
+    Label,
+    RobotLabel,
+)
 from robocal.model.profiles import load_profile
 
 from robocal.geometry.sensors import Sensor
@@ -17,10 +25,10 @@ def ds(tmp_path):
 def test_round_trip_of_frames_and_labels(ds):
     depth = np.full((288, 320), 2000, np.uint16)
     T_wc = make_T(rot_z(0.2), [1, 2, 3])
-    ds.write_frame(Frame(id="000001", T_world_camera=T_wc, t=12.5, sequence="rec-1", depth=depth,
-                         T_map_base=make_T(rot_z(1.0), [4, 5, 0])))
-    ds.write_frame(Frame(id="000002", T_world_camera=T_wc, t=12.7, sequence="rec-1",
-                         points=np.ones((10, 3), np.float32)))
+    ds.write_frame(DepthFrame(id="000001", T_world_camera=T_wc, t=12.5, sequence="rec-1",
+                              depth=depth, T_map_base=make_T(rot_z(1.0), [4, 5, 0])))
+    ds.write_frame(DepthFrame(id="000002", T_world_camera=T_wc, t=12.7, sequence="rec-1",
+                              points=np.ones((10, 3), np.float32)))
     again = Dataset(ds.root)
     assert again.ids == ["000001", "000002"]
     f = again.frame(0)
@@ -46,8 +54,8 @@ def test_sample_puts_the_box_in_the_upright_frame(ds):
     T_wc = make_T(R_wc, [0, 1.6, 0])
     R_wb = np.array([[0.0, 1, 0], [0, 0, 1], [1, 0, 0]])  # base x = world +z, z = world +y
     T_wb = make_T(R_wb, [0, 0, -3])
-    ds.write_frame(Frame(id="a", T_world_camera=T_wc, t=0.0, sequence="s",
-                         depth=np.full((288, 320), 1500, np.uint16)))
+    ds.write_frame(DepthFrame(id="a", T_world_camera=T_wc, t=0.0, sequence="s",
+                              depth=np.full((288, 320), 1500, np.uint16)))
     ds.write_label("a", Label(LABELLED, [RobotLabel.from_pose(T_wb, ds.profile)]))
     s = ds.sample("a")
     # upright: origin at the camera, y forward (world -z), z up

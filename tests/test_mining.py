@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from robocal.model.dataset import Dataset, Frame
+from robocal.model.dataset import Dataset, DepthFrame
 from robocal.model.detector import Detector
 from robocal.model.mining import build_mix, mine, read_scores, write_scores
 from robocal.model.profiles import load_profile
@@ -74,8 +74,8 @@ def test_mix_refuses_and_leaves_nothing(tmp_path: Path) -> None:
     a = make_dataset(tmp_path / "a", 4)
     other = Dataset.create(tmp_path / "ahat", Sensor.from_preset("hl2_ahat"),
                            load_profile("husky_iiwa"))
-    other.write_frame(Frame(id="x", T_world_camera=np.eye(4), t=0.0, sequence="s",
-                            points=np.zeros((10, 3), np.float32)))
+    other.write_frame(DepthFrame(id="x", T_world_camera=np.eye(4), t=0.0, sequence="s",
+                                 points=np.zeros((10, 3), np.float32)))
     with pytest.raises(ValueError, match="sensor"):
         build_mix(tmp_path / "mix", [a.root, other.root])
     with pytest.raises(ValueError, match="not sources"):

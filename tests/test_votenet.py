@@ -16,7 +16,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
-from robocal.model.dataset import NO_ROBOT, Dataset, Frame, Label, RobotLabel
+from robocal.model.dataset import NO_ROBOT, Dataset, DepthFrame, Label, RobotLabel
 from robocal.model.profiles import load_profile
 from robocal.model.votenet import (
     CPU,
@@ -29,6 +29,7 @@ from robocal.model.votenet import (
     votenet_loss,
 )
 
+from robocal.errors import UsageError
 from robocal.geometry.boxes import T_from_box
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import make_T, rot_z
@@ -107,8 +108,8 @@ def make_dataset(root: Path, n_frames: int, seed: int = 0, no_robot_every: int =
         with_robot = no_robot_every == 0 or i % no_robot_every != no_robot_every - 1
         pts_u, box = synthetic_scene(rng, with_robot, size=tuple(profile.box_size))
         fid = f"f{i:04d}"
-        ds.write_frame(Frame(id=fid, T_world_camera=np.eye(4), t=float(i), sequence="s0",
-                             points=(pts_u @ R_yz.T).astype(np.float32)))
+        ds.write_frame(DepthFrame(id=fid, T_world_camera=np.eye(4), t=float(i), sequence="s0",
+                                  points=(pts_u @ R_yz.T).astype(np.float32)))
         if box is None:
             ds.write_label(fid, Label(status=NO_ROBOT))
         else:
@@ -253,8 +254,9 @@ def _no_aug():
 
 
 def test_resume_and_checkpoint_round_trip(tmp_path: Path) -> None:
+    from robocal.model.checkpoint import load_checkpoint
     from robocal.model.detector import Detector
-    from robocal.model.train import load_checkpoint, train
+    from robocal.model.train import train
 
     make_dataset(tmp_path / "data", 4, seed=1)
     kw = dict(device="cpu", num_workers=0, model_overrides=_tiny_overrides(), progress=False,
@@ -317,8 +319,54 @@ def test_detector_default_weights_missing(tmp_path: Path, monkeypatch) -> None:
 
     missing = tmp_path / "nope.pt"
     monkeypatch.setattr(detector, "DEFAULT_WEIGHTS", missing)
-    with pytest.raises(FileNotFoundError, match=str(missing)):
+    with pytest.raises(UsageError, match=str(missing)):
         detector.Detector.load(None)
+
+
+def _usage_error_line(fn, *args) -> str:
+    with pytest.raises(UsageError) as e:
+        fn(*args)
+    msg = str(e.value)
+    assert "\n" not in msg  # one line, for the CLI
+    return msg
+
+
+def test_load_checkpoint_refuses_bad_files_in_one_line(tmp_path: Path) -> None:
+    from robocal.model.checkpoint import export_weights, load_checkpoint, make_checkpoint
+    from robocal.model.detector import Detector
+    from robocal.model.train import TRAIN_CPU
+
+    assert "not found" in _usage_error_line(load_checkpoint, tmp_path / "missing.pt")
+    assert "not found" in _usage_error_line(Detector.load, tmp_path / "missing.pt")
+    assert "not found" in _usage_error_line(export_weights, tmp_path / "missing.pt",
+                                            tmp_path / "out.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a zip, not a pickle")
+    assert "not a robocal-votenet" in _usage_error_line(load_checkpoint, tmp_path / "junk.pt")
+    torch.save({"format": "something-else"}, tmp_path / "other.pt")
+    assert "not a robocal-votenet" in _usage_error_line(load_checkpoint, tmp_path / "other.pt")
+    good = make_checkpoint(VoteNet(TINY), TRAIN_CPU, load_profile("husky_iiwa"), state={})
+    torch.save({k: v for k, v in good.items() if k != "model"}, tmp_path / "nokeys.pt")
+    assert "no model" in _usage_error_line(load_checkpoint, tmp_path / "nokeys.pt")
+    # weights of another shape than the config says
+    torch.save({**good, "config": CPU.to_dict()}, tmp_path / "mismatch.pt")
+    assert "not a usable" in _usage_error_line(load_checkpoint, tmp_path / "mismatch.pt")
+    torch.save({**good, "profile": {"name": "x"}}, tmp_path / "noprofile.pt")
+    assert "bad robot profile" in _usage_error_line(Detector.load, tmp_path / "noprofile.pt")
+
+
+def test_inference_imports_no_training() -> None:
+    # A fresh interpreter: this one has imported training already.
+    import subprocess
+    import sys
+
+    # torch itself imports tqdm (torch.hub): count only what inference adds on top of torch.
+    code = ("import sys, torch; before = set(sys.modules); "
+            "import robocal.model.detector, robocal.model.checkpoint; "
+            "bad = sorted(m for m in set(sys.modules) - before if m == 'robocal.model.train' "
+            "or m.split('.')[0] in ('matplotlib', 'pybullet', 'pybullet_data', 'tqdm')); "
+            "print(bad); sys.exit(bool(bad))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_get_config_overrides() -> None:

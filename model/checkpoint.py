@@ -1,0 +1,135 @@
+"""The checkpoint format: what model/train.py writes and inference loads.
+
+A checkpoint is a dict saved with torch.save (tensors and plain containers only)::
+
+    format, version      "robocal-votenet", 1
+    config               the network's VoteNetConfig, as a dict
+    train_config         the schedule it was trained with (model/train.py's TrainConfig)
+    profile              the robot profile (model/profiles.py)
+    model                the network's state_dict
+    meta                 where the run stood, torch version, host, time
+    rng, optimizer, scheduler   resume state; export_weights strips them for shipping
+
+Inference imports this module, never model/train.py: no data loading, schedule or plotting.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from robocal.model.profiles import RobotProfile
+from robocal.model.votenet import VoteNet, VoteNetConfig
+
+from robocal.errors import UsageError
+
+CHECKPOINT_FORMAT = "robocal-votenet"
+CHECKPOINT_VERSION = 1
+# What load_checkpoint needs to rebuild a detector; a file without them is not one of ours.
+REQUIRED_KEYS = ("config", "profile", "model")
+
+
+class _Config(Protocol):
+    def to_dict(self) -> dict[str, Any]: ...
+
+
+class _Stateful(Protocol):
+    def state_dict(self) -> dict[str, Any]: ...
+
+
+def pick_device(device: str) -> torch.device:
+    """"auto" (CUDA if there is one, else CPU), "cpu", "cuda", "cuda:1", ..."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("device='cuda' but CUDA is not available")
+    return torch.device(device)
+
+
+def save_atomic(obj: dict[str, Any], path: Path) -> None:
+    """torch.save to a temporary name, then rename: a crash never leaves half a file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def make_checkpoint(model: VoteNet, tcfg: _Config, profile: RobotProfile, state: dict,
+                    optimizer: _Stateful | None = None, scheduler: _Stateful | None = None,
+                    ) -> dict[str, Any]:
+    """Everything to rebuild the model (config, profile, weights) and to resume training.
+
+    tcfg: the TrainConfig; optimizer, scheduler: the torch optimiser and train.Schedule.
+    """
+    ckpt: dict[str, Any] = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "config": model.cfg.to_dict(),
+        "train_config": tcfg.to_dict(),
+        "profile": profile.to_dict(),
+        "model": model.state_dict(),
+        "meta": {**state, "torch": str(torch.__version__), "host": platform.node(),
+                 "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S")},
+        "rng": {"torch": torch.get_rng_state()},
+    }
+    if torch.cuda.is_available():
+        ckpt["rng"]["cuda"] = torch.cuda.get_rng_state_all()
+    if optimizer is not None:
+        ckpt["optimizer"] = optimizer.state_dict()
+    if scheduler is not None:
+        ckpt["scheduler"] = scheduler.state_dict()
+    return ckpt
+
+
+def read_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dict[str, Any]:
+    """The checkpoint dict at path, its tensors on device.
+
+    Raises UsageError (one line) for a missing file or one that is not a robocal checkpoint:
+    the path is the user's input, so a traceback would only hide the message.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"checkpoint not found: {path}")
+    try:
+        # weights_only: a checkpoint holds only tensors and plain containers, so never
+        # unpickle code from a file someone sent.
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # torch reports a bad file as any of several error types
+        raise UsageError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint (unreadable: "
+                         f"{type(e).__name__})") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise UsageError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
+    missing = [k for k in REQUIRED_KEYS if k not in ckpt]
+    if missing:
+        raise UsageError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint (no {', '.join(missing)})")
+    return ckpt
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
+                    ) -> tuple[VoteNet, dict[str, Any]]:
+    """A checkpoint -> (model in eval mode on device, the checkpoint dict).
+
+    UsageError, as read_checkpoint, also when its config or weights do not make a VoteNet.
+    """
+    ckpt = read_checkpoint(path, device)
+    try:
+        model = VoteNet(VoteNetConfig.from_dict(ckpt["config"])).to(device)
+        model.load_state_dict(ckpt["model"])
+    except (TypeError, ValueError, KeyError, RuntimeError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise UsageError(f"{path}: not a usable {CHECKPOINT_FORMAT} checkpoint ({first})") from e
+    return model.eval(), ckpt
+
+
+def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
+    """Strip a training checkpoint to what inference needs (no optimiser state): to ship."""
+    ckpt = read_checkpoint(checkpoint)
+    for k in ("optimizer", "scheduler", "rng"):
+        ckpt.pop(k, None)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_atomic(ckpt, out)
+    return out
