@@ -12,18 +12,11 @@ reference, so 1x1 convolutions are the shared MLPs. Boxes are ``[cx, cy, cz, l, 
 (robocal/geometry/boxes.py), yaw over the full circle.
 """
 
-# ruff: noqa: E402
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
-
-# Before torch's first import: torch's and numba's OpenMP runtimes share the cores, and idle
-# threads that spin (the default) starve the busy ones; passive waiting measured ~5x faster
-# training steps on 2 cores. Has no effect if torch was imported already.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch
 import torch.nn as nn

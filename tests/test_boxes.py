@@ -7,7 +7,6 @@ from robocal.geometry.boxes import (
     box_corners,
     box_from_T,
     box_iou_3d,
-    iou_matrix,
     nms,
     points_in_box,
     polygon_area,
@@ -108,6 +107,5 @@ def test_nms_keeps_the_best_of_overlapping_boxes():
     boxes = np.stack([BOX, BOX + [0.05, 0, 0, 0, 0, 0, 0.05], BOX + [5, 0, 0, 0, 0, 0, 0]])
     keep = nms(boxes, np.array([0.5, 0.9, 0.3]), iou_threshold=0.25)
     assert keep.tolist() == [1, 2]
-    m = iou_matrix(boxes, boxes)
-    np.testing.assert_allclose(np.diag(m), 1.0)
-    assert m[0, 2] == 0.0
+    assert box_iou_3d(boxes[1], boxes[1]) == pytest.approx(1.0)
+    assert box_iou_3d(boxes[0], boxes[2]) == 0.0

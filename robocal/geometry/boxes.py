@@ -76,17 +76,6 @@ def box_iou_3d(a: np.ndarray, b: np.ndarray) -> float:
     return float(inter / union) if union > 0 else 0.0
 
 
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N,7) x (M,7) -> (N,M) IoU, with a cheap centre-distance pre-check."""
-    out = np.zeros((len(a), len(b)))
-    for i in range(len(a)):
-        for j in range(len(b)):
-            reach = (np.hypot(a[i, 3], a[i, 4]) + np.hypot(b[j, 3], b[j, 4])) / 2
-            if np.hypot(a[i, 0] - b[j, 0], a[i, 1] - b[j, 1]) < reach:
-                out[i, j] = box_iou_3d(a[i], b[j])
-    return out
-
-
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.25) -> np.ndarray:
     """Oriented-box NMS; returns kept indices, best score first."""
     order = np.argsort(-scores, kind="stable")
