@@ -130,7 +130,7 @@ def usable_indices(ds: Dataset) -> list[int]:
     return out
 
 
-class Frames(torch.utils.data.Dataset):
+class TrainingSamples(torch.utils.data.Dataset):
     """Upright clouds subsampled to a fixed count, augmented, with their boxes.
 
     Indexed by (position, epoch): the pair seeds the sample's own RNG, so the draw does not
@@ -320,13 +320,14 @@ def train(
     is kept (the weights fix its shape), the schedule is the one asked for.
     """
     t_start = time.monotonic()
+    # The inputs first: a bad device or a missing dataset must not leave an empty out_dir.
+    dev = pick_device(device)
+    ds = Dataset(data_dir)
+    vds = Dataset(val_dir) if val_dir is not None else None
+    profile = ds.profile
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     last_path, best_path, metrics_path = out / "last.pt", out / "best.pt", out / "metrics.jsonl"
-    dev = pick_device(device)
-
-    ds = Dataset(data_dir)
-    profile = ds.profile
     ckpt: dict[str, Any] | None = None
     if resume and last_path.exists():
         ckpt = read_checkpoint(last_path)
@@ -364,17 +365,16 @@ def train(
     train_idx = usable_indices(ds)
     if not train_idx:
         raise ValueError(f"{data_dir}: no frames with a usable label (labelled / no_robot)")
-    train_set = Frames(data_dir, train_idx, cfg.num_points, tcfg.augment, tcfg.seed)
+    train_set = TrainingSamples(data_dir, train_idx, cfg.num_points, tcfg.augment, tcfg.seed)
     val_loader = None
-    if val_dir is not None:
-        vds = Dataset(val_dir)
+    if vds is not None:
         val_idx = usable_indices(vds)
         if len(val_idx) > tcfg.val_max_frames:  # evenly spread, so every sequence shows up
             val_idx = [val_idx[int(j)] for j in
                        np.linspace(0, len(val_idx) - 1, tcfg.val_max_frames).round()]
         if val_idx:
             # No augmentation; seeded subsampling (a fixed epoch key): the same set every time.
-            val_set = Frames(val_dir, val_idx, cfg.num_points, None, tcfg.seed)
+            val_set = TrainingSamples(val_dir, val_idx, cfg.num_points, None, tcfg.seed)
             keys = [(i, VAL_EPOCH) for i in range(len(val_idx))]
             val_loader = DataLoader(
                 val_set, batch_sampler=[keys[j:j + tcfg.batch_size]
