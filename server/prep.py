@@ -1,12 +1,16 @@
 """Frame preparation: validated protocol messages -> the upright cloud the detector takes.
 
 Two steps. ``check_frame`` runs as a message arrives, on the event loop: poses, shapes,
-codec, counts, everything that costs microseconds, so a bad frame is told at once.
-``decode_frame`` is the CPU-bound part (decompression, depth -> points, one matrix product
-over the cloud); the inference worker has it run in the decode pool just before the frame's
-turn, so frames that a newer one replaces are never decoded. Every failure is a
-ProtocolError with the protocol's code: a bad message costs its sender an ``error``, nothing
-more.
+codec, counts, everything that costs microseconds, so a bad frame is told at once; it gives a
+``CheckedInput``. ``decode_frame`` is the CPU-bound part (decompression, depth -> points, one
+matrix product over the cloud) and gives an ``UprightCloud``; the inference worker has it run
+in the decode pool just before the frame's turn, so frames that a newer one replaces are never
+decoded. Every failure is a ProtocolError with the protocol's code: a bad message costs its
+sender an ``error``, nothing more.
+
+Names: ``FrameMessage`` is the protocol's ``frame`` message (robocal.wire.protocol.Frame);
+the server's own stages of it are ``CheckedInput`` and ``UprightCloud``, so that "frame" keeps
+meaning the message (and, in the recorder, the dataset's frame).
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from robocal.geometry.sensors import PRESETS, Sensor, lut_from_intrinsics
 from robocal.geometry.transforms import T_from_list, TransformError, inv_T, transform_points
 from robocal.geometry.upright import CAMERA_WORLD_UP, HOLOLENS_WORLD_UP, T_world_upright, unit_up
 from robocal.wire.codecs import CODECS, DTYPES, CodecError, decode_array
-from robocal.wire.protocol import Array, ErrorCode, Frame, PredictRequest, ProtocolError
+from robocal.wire.protocol import Array, ErrorCode, PredictRequest, ProtocolError
+from robocal.wire.protocol import Frame as FrameMessage
 from robocal.wire.protocol import Sensor as SensorMsg
 
 
@@ -31,8 +36,9 @@ class PrepLimits:
 
 
 @dataclass
-class PreparedFrame:
-    """A frame ready for the model, with what the answer needs to go back to the world."""
+class UprightCloud:
+    """A decoded frame ready for the model (its cloud in the upright frame), with what the
+    answer needs to go back to the world."""
 
     seq: int
     t: float
@@ -115,10 +121,11 @@ def _transform(values: list[float] | None, what: str, seq: int) -> np.ndarray | 
 
 
 @dataclass
-class CheckedFrame:
-    """A frame whose cheap checks passed (poses, shapes, codec, counts), not yet decoded."""
+class CheckedInput:
+    """A frame message (or /v1/predict request) whose cheap checks passed (poses, shapes,
+    codec, counts), not yet decoded."""
 
-    msg: Frame | PredictRequest
+    msg: FrameMessage | PredictRequest
     sensor: Sensor | None
     world_up: np.ndarray  # (3,) unit
     T_world_camera: np.ndarray  # (4,4); the identity for a predict without one
@@ -139,8 +146,8 @@ def _check_array(a: Array, what: str, seq: int) -> None:
                          f"{a.shape}", seq)
 
 
-def check_frame(frame: Frame | PredictRequest, sensor: Sensor | None, world_up: np.ndarray,
-                limits: PrepLimits) -> CheckedFrame:
+def check_frame(frame: FrameMessage | PredictRequest, sensor: Sensor | None,
+                world_up: np.ndarray, limits: PrepLimits) -> CheckedInput:
     """Every check that costs microseconds, run as the message arrives (on the event loop),
     so that a bad frame is told at once even when a newer frame would replace it."""
     seq = frame.seq
@@ -165,12 +172,26 @@ def check_frame(frame: Frame | PredictRequest, sensor: Sensor | None, world_up: 
         if p.shape[0] == 0:
             raise _bad_frame("empty cloud: no points", seq)
         _check_array(p, "points", seq)
-    return CheckedFrame(msg=frame, sensor=sensor, world_up=world_up,
+    return CheckedInput(msg=frame, sensor=sensor, world_up=world_up,
                         T_world_camera=np.eye(4) if T_world_camera is None else T_world_camera,
                         T_map_base=T_map_base)
 
 
-def camera_points(checked: CheckedFrame, limits: PrepLimits) -> np.ndarray:
+def check_request(req: PredictRequest, limits: PrepLimits) -> CheckedInput:
+    """A /v1/predict request's sensor (if any) and its frame's checks, as a stream session's.
+
+    Resolving a sensor may decode a whole LUT: run it in the decode pool.
+    """
+    sensor = None
+    if req.sensor is not None:
+        try:
+            sensor = resolve_sensor(req.sensor, limits)
+        except ValueError as e:
+            raise _bad_frame(f"sensor: {e}", req.seq) from e
+    return check_frame(req, sensor, predict_world_up(req), limits)
+
+
+def camera_points(checked: CheckedInput, limits: PrepLimits) -> np.ndarray:
     """The frame's depth or points -> (N,3) float32 camera-frame points, all finite."""
     frame, sensor, seq = checked.msg, checked.sensor, checked.msg.seq
     if frame.depth is not None:
@@ -185,7 +206,7 @@ def camera_points(checked: CheckedFrame, limits: PrepLimits) -> np.ndarray:
     return pts
 
 
-def decode_frame(checked: CheckedFrame, limits: PrepLimits) -> PreparedFrame:
+def decode_frame(checked: CheckedInput, limits: PrepLimits) -> UprightCloud:
     """Decode a checked frame; the cloud comes back in the upright frame. CPU-bound: runs in
     the decode pool, and only for frames that will run (not for frames a newer one replaces).
     """
@@ -193,21 +214,14 @@ def decode_frame(checked: CheckedFrame, limits: PrepLimits) -> PreparedFrame:
     T_wu = T_world_upright(checked.T_world_camera, checked.world_up)
     T_upright_camera = inv_T(T_wu) @ checked.T_world_camera
     pts_u = transform_points(T_upright_camera, pts_camera).astype(np.float32, copy=False)
-    return PreparedFrame(seq=checked.msg.seq, t=checked.msg.t, points_upright=pts_u,
-                         T_world_upright=T_wu, T_map_base=checked.T_map_base,
-                         world_up=checked.world_up)
-
-
-def prepare_frame(frame: Frame | PredictRequest, sensor: Sensor | None,
-                  world_up: np.ndarray, limits: PrepLimits) -> PreparedFrame:
-    """check_frame then decode_frame, in one go.
-
-    A PredictRequest without T_world_camera has the camera as its world (PROTOCOL.md).
-    """
-    return decode_frame(check_frame(frame, sensor, world_up, limits), limits)
+    return UprightCloud(seq=checked.msg.seq, t=checked.msg.t, points_upright=pts_u,
+                        T_world_upright=T_wu, T_map_base=checked.T_map_base,
+                        world_up=checked.world_up)
 
 
 def predict_world_up(req: PredictRequest) -> np.ndarray:
+    """A predict request's up: without T_world_camera the world is the camera frame, whose
+    up is -y (PROTOCOL.md)."""
     default = HOLOLENS_WORLD_UP if req.T_world_camera is not None else CAMERA_WORLD_UP
     try:
         return resolve_world_up(req.world_up, default)

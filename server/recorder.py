@@ -39,15 +39,15 @@ import queue
 import re
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from robocal.model.dataset import PROPOSED, Dataset, Frame, Label, RobotLabel
+from robocal.model.dataset import PROPOSED, Dataset, DepthFrame, Label, RobotLabel
 from robocal.model.profiles import RobotProfile
-from robocal.server.prep import CheckedFrame, PreparedFrame, PrepLimits
+from robocal.server.prep import CheckedInput, PrepLimits
 
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import T_from_list
@@ -83,25 +83,6 @@ class RecordTag:
     frame_id: str
     sequence: str
     seq: int
-
-
-@dataclass
-class RecordedFrame(PreparedFrame):
-    """A prepared frame that remembers where it was recorded, so its answer finds it."""
-
-    record: RecordTag | None = None
-
-
-def tag_prepare(prepare: Callable[[], PreparedFrame], tag: RecordTag
-                ) -> Callable[[], RecordedFrame]:
-    """Wrap a job's prepare() so that the frame it returns carries its RecordTag."""
-
-    def run() -> RecordedFrame:
-        p = prepare()
-        return RecordedFrame(**{f.name: getattr(p, f.name) for f in fields(PreparedFrame)},
-                             record=tag)
-
-    return run
 
 
 def _safe(key: str) -> str:
@@ -150,7 +131,7 @@ class Recorder:
         s[1] += 1
         return tag
 
-    def frame(self, tag: RecordTag, checked: CheckedFrame) -> None:
+    def frame(self, tag: RecordTag, checked: CheckedInput) -> None:
         self._put(("frame", tag, checked))
 
     def propose(self, tag: RecordTag, detections: Sequence[Any]) -> None:
@@ -197,7 +178,7 @@ class Recorder:
                 self.failures += 1
                 log.exception("recording %s %s failed", kind, tag.frame_id)
 
-    def _write_frame(self, tag: RecordTag, checked: CheckedFrame) -> None:
+    def _write_frame(self, tag: RecordTag, checked: CheckedInput) -> None:
         msg = checked.msg
         depth = points = None
         try:
@@ -217,9 +198,9 @@ class Recorder:
         if (ds.root / "frames" / f"{tag.frame_id}.npz").exists():
             log.error("not recording %s: a frame with that id exists", tag.frame_id)
             return
-        ds.write_frame(Frame(id=tag.frame_id, T_world_camera=checked.T_world_camera,
-                             t=float(msg.t), sequence=tag.sequence, depth=depth, points=points,
-                             T_map_base=checked.T_map_base))
+        ds.write_frame(DepthFrame(id=tag.frame_id, T_world_camera=checked.T_world_camera,
+                                  t=float(msg.t), sequence=tag.sequence, depth=depth,
+                                  points=points, T_map_base=checked.T_map_base))
         self.frames_written += 1
 
     def _write_label(self, tag: RecordTag, detections: list[Any]) -> None:
@@ -241,7 +222,7 @@ class Recorder:
 
     # -- which dataset a session goes to -------------------------------------------------------
 
-    def _target(self, key: str, checked: CheckedFrame) -> Dataset:
+    def _target(self, key: str, checked: CheckedInput) -> Dataset:
         ds = self._targets.get(key)
         if ds is None:
             ds = self._resolve(key, checked)
@@ -255,7 +236,7 @@ class Recorder:
             self._datasets[root] = Dataset(root)
         return self._datasets.get(root)
 
-    def _resolve(self, key: str, checked: CheckedFrame) -> Dataset:
+    def _resolve(self, key: str, checked: CheckedInput) -> Dataset:
         if self.profile is None:
             raise RuntimeError("the recorder has no robot profile yet (model not ready)")
         sensor, up = checked.sensor, np.asarray(checked.world_up, dtype=np.float64)

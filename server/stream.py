@@ -11,24 +11,30 @@ A session is two tasks over one socket:
 
 One writer means one sender per socket, and ordering comes for free. Nothing a client sends
 can raise out of the loop: every failure becomes an ``error`` message or a close code.
+
+The endpoint admits a session (auth by header, ``?token=`` or ``token`` in hello; readiness;
+a ``max_sessions`` slot in the registry, server/sessions.py), runs its handshake and then the
+session; frames go through the shared frame path (server/frames.py).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import logging
 import time
 import uuid
 from collections import deque
-from typing import Any
+from typing import Annotated, Any
 
 import msgpack
+import numpy as np
+from fastapi import APIRouter, Depends
 from pydantic import ValidationError
+from robocal.server.auth import bearer_token, token_ok
 from robocal.server.prep import check_frame, resolve_sensor, resolve_world_up
-from robocal.server.service import SERVER_NAME, Service
-from robocal.server.worker import Submit, WorkerStopped
+from robocal.server.runtime import SERVER_NAME, Runtime, get_runtime
+from robocal.server.worker import Job, Submit, WorkerStopped
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
 from robocal.geometry.sensors import Sensor
@@ -36,15 +42,16 @@ from robocal.wire.protocol import (
     PROTOCOL_VERSION,
     Error,
     ErrorCode,
-    Frame,
     Hello,
     ProtocolError,
     Welcome,
     describe_validation_error,
     dump,
 )
+from robocal.wire.protocol import Frame as FrameMessage
 
 log = logging.getLogger("robocal.stream")
+router = APIRouter()
 
 # Close codes (RFC 6455).
 CLOSE_NORMAL, CLOSE_GOING_AWAY, CLOSE_UNSUPPORTED_DATA = 1000, 1001, 1003
@@ -77,23 +84,15 @@ def _seq_of(obj: dict[str, Any]) -> int | None:
     return seq if isinstance(seq, int) and not isinstance(seq, bool) else None
 
 
-def bearer_token(headers: Any, query: Any) -> str | None:
-    auth = headers.get("authorization")
-    if auth and auth.lower().startswith("bearer "):
-        return auth[7:].strip()
-    return query.get("token")
-
-
-def token_ok(given: str | None, expected: str) -> bool:
-    return given is not None and hmac.compare_digest(given.encode(), expected.encode())
-
-
 class StreamSession:
-    def __init__(self, ws: WebSocket, service: Service, session_id: str, hello: Hello,
-                 sensor: Sensor | None, world_up: Any) -> None:
-        self.ws, self.service, self.id = ws, service, session_id
+    """One open /v1/stream session, past its handshake."""
+
+    def __init__(self, ws: WebSocket, runtime: Runtime, session_id: str, hello: Hello,
+                 sensor: Sensor | None, world_up: np.ndarray) -> None:
+        self.ws, self.runtime, self.id = ws, runtime, session_id
+        self.frames, self.metrics = runtime.frames, runtime.metrics
         self.hello, self.sensor, self.world_up = hello, sensor, world_up
-        self.cal = service.new_calibration(world_up)
+        self.cal = self.frames.new_calibration(world_up)
         self.log = SessionLog(log, {"session": session_id})
         self.dropped = 0  # replaced frames not yet reported in a result
         self._out: deque[tuple[str, Any]] = deque()
@@ -117,7 +116,7 @@ class StreamSession:
         self._wake.set()
 
     async def _error(self, e: ProtocolError) -> None:
-        self.service.metrics.error(e.code)
+        self.metrics.error(e.code)
         self.log.info("error %s (seq %s): %s", e.code, e.seq, e.message)
         await self._put("msg", dump(Error(code=e.code, message=e.message, seq=e.seq)))
 
@@ -162,16 +161,15 @@ class StreamSession:
                 await self._error(ProtocolError(ErrorCode.internal, "internal error", seq))
 
     async def _on_frame(self, obj: dict[str, Any], t_received: float) -> None:
-        svc = self.service
-        svc.metrics.frames_in.labels("stream").inc()
+        self.metrics.frames_in.labels("stream").inc()
         seq = _seq_of(obj)
         try:
-            frame = Frame.model_validate(obj)
+            frame = FrameMessage.model_validate(obj)
         except ValidationError as e:
             raise ProtocolError(ErrorCode.bad_frame, describe_validation_error(e), seq) from e
-        svc.check_accepting(frame.seq)
-        checked = check_frame(frame, self.sensor, self.world_up, svc.limits)
-        job, outcome, old = svc.submit(self.id, checked, t_received)
+        self.frames.check_accepting(frame.seq)
+        checked = check_frame(frame, self.sensor, self.world_up, self.runtime.limits)
+        job, outcome, old = self.frames.submit(self.id, checked, t_received)
         if outcome is Submit.REPLACED:
             # Latest frame wins: the older one never runs and is never answered.
             with contextlib.suppress(ValueError):
@@ -179,7 +177,7 @@ class StreamSession:
             if not old.future.done():
                 old.future.set_result(None)
             self.dropped += 1
-            svc.metrics.frames_dropped.inc()
+            self.metrics.frames_dropped.inc()
         await self._put("job", job)
 
     # -- writer ---------------------------------------------------------------------------------
@@ -204,8 +202,7 @@ class StreamSession:
             if len(self._out) < OUTBOX_LIMIT:
                 self._room.set()
 
-    async def _answer(self, job: Any) -> None:
-        svc = self.service
+    async def _answer(self, job: Job) -> None:
         seq = job.context.seq
         try:
             inference = await job.future
@@ -220,17 +217,16 @@ class StreamSession:
             if inference is None:  # replaced while the writer waited on it
                 return
             try:
-                result = svc.make_result(inference, job.context.t_received, self.cal,
-                                         self.dropped)
+                result = self.frames.answer(job.context, inference, self.cal, self.dropped)
             except Exception:  # noqa: BLE001
                 self.log.exception("building the result of seq %s failed", seq)
                 err = ProtocolError(ErrorCode.internal, "internal error", seq)
             else:
                 self.dropped = 0
-                svc.metrics.frames_answered.labels("stream").inc()
+                self.metrics.frames_answered.labels("stream").inc()
                 await self._send(dump(result))
                 return
-        svc.metrics.error(err.code)
+        self.metrics.error(err.code)
         await self._send(dump(Error(code=err.code, message=err.message, seq=err.seq)))
 
     # -- the session ----------------------------------------------------------------------------
@@ -238,7 +234,7 @@ class StreamSession:
     async def run(self) -> None:
         reader = asyncio.create_task(self._read_loop(), name=f"read-{self.id}")
         writer = asyncio.create_task(self._write_loop(), name=f"write-{self.id}")
-        if self.service.draining:  # shutdown began during the handshake
+        if self.runtime.sessions.draining:  # shutdown began during the handshake
             self._drain.set()
         drain = asyncio.create_task(self._drain.wait(), name=f"drain-{self.id}")
         try:
@@ -253,12 +249,12 @@ class StreamSession:
                 while not reader.done() and not self._reader_idle.is_set():
                     await self._reader_idle.wait()
                 reader.cancel()
-                await self._flush(self.service.settings.drain_timeout_s)
+                await self._flush(self.runtime.settings.drain_timeout_s)
                 await self._close(CLOSE_GOING_AWAY, "server shutting down")
                 return
             reason = reader.result() if not reader.cancelled() else "disconnect"
             if reason == "bye":
-                await self._flush(self.service.settings.drain_timeout_s)
+                await self._flush(self.runtime.settings.drain_timeout_s)
                 await self._close(CLOSE_NORMAL, "bye")
         except (WebSocketDisconnect, RuntimeError, OSError) as e:
             self.log.info("connection lost: %s", type(e).__name__)
@@ -281,7 +277,7 @@ class StreamSession:
         self.log.info("closed %d (%s)", code, reason)
 
     def _release(self) -> None:
-        self.service.worker.cancel(self.id)
+        self.runtime.service.cancel(self.id)
         for kind, item in self._out:
             if kind == "job" and not item.future.done():
                 item.future.set_result(None)
@@ -296,60 +292,58 @@ class StreamSession:
 # -- the endpoint ------------------------------------------------------------------------------
 
 
-async def _refuse(ws: WebSocket, service: Service, code: ErrorCode, message: str,
+async def _refuse(ws: WebSocket, runtime: Runtime, code: ErrorCode, message: str,
                   close_code: int) -> None:
-    service.metrics.error(code)
+    runtime.metrics.error(code)
     with contextlib.suppress(Exception):
         await ws.send_bytes(msgpack.packb(dump(Error(code=code, message=message))))
         await ws.close(close_code, message[:120])
 
 
-async def stream_endpoint(ws: WebSocket, service: Service) -> None:
+@router.websocket("/v1/stream")
+async def stream_endpoint(ws: WebSocket, runtime: Annotated[Runtime, Depends(get_runtime)]
+                          ) -> None:
     await ws.accept()
     session_id = uuid.uuid4().hex[:12]
     slog = SessionLog(log, {"session": session_id})
     peer = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
-    if service.draining:
-        return await _refuse(ws, service, ErrorCode.not_ready, "the server is shutting down",
+    sessions, settings = runtime.sessions, runtime.settings
+    if sessions.draining:
+        return await _refuse(ws, runtime, ErrorCode.not_ready, "the server is shutting down",
                              CLOSE_GOING_AWAY)
-    expected = service.settings.token_value()
+    expected = settings.token_value()
     given = bearer_token(ws.headers, ws.query_params)
     if expected is not None and given is not None and not token_ok(given, expected):
         slog.info("wrong token from %s", peer)
-        return await _refuse(ws, service, ErrorCode.unauthorized, "wrong token", CLOSE_POLICY)
+        return await _refuse(ws, runtime, ErrorCode.unauthorized, "wrong token", CLOSE_POLICY)
     authed = expected is None or given is not None
-    if not service.ready:
-        return await _refuse(ws, service, ErrorCode.not_ready, "the model is still loading"
-                             if service.failure is None else "the model failed to load",
+    if not runtime.ready:
+        return await _refuse(ws, runtime, ErrorCode.not_ready, "the model is still loading"
+                             if runtime.service.failure is None else "the model failed to load",
                              CLOSE_TRY_AGAIN_LATER)
-    if len(service.sessions) >= service.settings.max_sessions:
-        return await _refuse(ws, service, ErrorCode.overloaded,
-                             f"max_sessions ({service.settings.max_sessions}) reached",
+    if sessions.full:
+        return await _refuse(ws, runtime, ErrorCode.overloaded,
+                             f"max_sessions ({settings.max_sessions}) reached",
                              CLOSE_TRY_AGAIN_LATER)
-    # Reserve the slot before the first await that a second client could overtake.
-    service.sessions[session_id] = None
-    service.metrics.open_sessions.set(len(service.sessions))
-    try:
-        session = await _handshake(ws, service, session_id, slog, authed, expected)
+    # The slot is taken before the first await that a second client could overtake.
+    with sessions.slot(session_id):
+        session = await _handshake(ws, runtime, session_id, slog, authed, expected)
         if session is None:
             return
-        service.sessions[session_id] = session
+        sessions.admit(session_id, session)
         slog.info("open: client %r from %s, sensor %s", session.hello.client, peer,
                   session.sensor.preset or f"{session.sensor.width}x{session.sensor.height}"
                   if session.sensor else "none (points)")
         await session.run()
-    finally:
-        service.sessions.pop(session_id, None)
-        service.metrics.open_sessions.set(len(service.sessions))
 
 
-async def _handshake(ws: WebSocket, service: Service, session_id: str, slog: SessionLog,
+async def _handshake(ws: WebSocket, runtime: Runtime, session_id: str, slog: SessionLog,
                      authed: bool, expected: str | None) -> StreamSession | None:
     """Read and check hello; answer welcome, or error and close. None if refused."""
     try:
         msg = await asyncio.wait_for(ws.receive(), HELLO_TIMEOUT_S)
     except TimeoutError:
-        await _refuse(ws, service, ErrorCode.bad_hello, "no hello", CLOSE_UNSUPPORTED_DATA)
+        await _refuse(ws, runtime, ErrorCode.bad_hello, "no hello", CLOSE_UNSUPPORTED_DATA)
         return None
     if msg["type"] == "websocket.disconnect":
         return None
@@ -361,7 +355,7 @@ async def _handshake(ws: WebSocket, service: Service, session_id: str, slog: Ses
         tok = obj.get("token") if obj is not None else None
         if not (isinstance(tok, str) and token_ok(tok, expected)):
             slog.info("missing or wrong token")
-            await _refuse(ws, service, ErrorCode.unauthorized, "missing or wrong token",
+            await _refuse(ws, runtime, ErrorCode.unauthorized, "missing or wrong token",
                           CLOSE_POLICY)
             return None
     try:
@@ -379,12 +373,13 @@ async def _handshake(ws: WebSocket, service: Service, session_id: str, slog: Ses
         world_up = resolve_world_up(hello.world_up, (0.0, 1.0, 0.0))
         sensor = None
         if hello.sensor is not None:
-            sensor = await service.run_in_pool(resolve_sensor, hello.sensor, service.limits)
+            sensor = await runtime.service.run_in_pool(resolve_sensor, hello.sensor,
+                                                       runtime.limits)
     except ValueError as e:
         slog.info("bad hello: %s", e)
-        await _refuse(ws, service, ErrorCode.bad_hello, str(e), CLOSE_UNSUPPORTED_DATA)
+        await _refuse(ws, runtime, ErrorCode.bad_hello, str(e), CLOSE_UNSUPPORTED_DATA)
         return None
-    welcome = Welcome(session=session_id, server=SERVER_NAME, model=service.model_info,
-                      limits=service.wire_limits())
+    welcome = Welcome(session=session_id, server=SERVER_NAME, model=runtime.service.model_info,
+                      limits=runtime.wire_limits())
     await ws.send_bytes(msgpack.packb(dump(welcome), use_bin_type=True))
-    return StreamSession(ws, service, session_id, hello, sensor, world_up)
+    return StreamSession(ws, runtime, session_id, hello, sensor, world_up)

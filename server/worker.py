@@ -35,6 +35,8 @@ from typing import Any
 
 from robocal.server.metrics import Metrics
 
+from robocal.errors import UsageError
+
 log = logging.getLogger("robocal.worker")
 
 
@@ -42,7 +44,7 @@ log = logging.getLogger("robocal.worker")
 class Inference:
     """What the model said about one frame, and what it cost."""
 
-    prepared: Any  # what the job's prepare() returned (server.prep.PreparedFrame)
+    prepared: Any  # what the job's prepare() returned (robocal.server.prep.UprightCloud)
     detections: list[Any]  # model.detector.Detection, best first
     decode_s: float  # prepare() itself (it may have run while the job waited)
     queue_s: float  # submitted -> its batch started
@@ -164,6 +166,10 @@ class InferenceWorker:
                 self.max_batch = 8 if str(getattr(det, "device", "cpu")).startswith("cuda") else 1
             if self._warmup is not None:
                 self._warmup(det)
+        except UsageError as e:  # a missing or corrupt checkpoint: its one line says it all
+            log.error("model failed to load: %s", e)
+            self._on_failed(e)
+            return
         except BaseException as e:  # noqa: BLE001 - reported, the service stays up unready
             log.exception("model failed to load")
             self._on_failed(e)

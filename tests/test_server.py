@@ -535,7 +535,7 @@ def test_eight_sessions_at_5hz(server: LiveServer, ds: Dataset) -> None:
 
     async def watch(stop: asyncio.Event) -> None:
         while not stop.is_set():
-            depth_seen.append(server.service.worker.depth)
+            depth_seen.append(server.runtime.service.depth)
             await asyncio.sleep(0.05)
 
     async def go() -> list[tuple[int, list[tuple[float, dict[str, Any]]]]]:

@@ -54,7 +54,9 @@ def check_command(argv: list[str]) -> None:
 def app_routes() -> set[str]:
     from robocal.server.app import create_app
 
-    return {getattr(r, "path", "") for r in create_app(Settings()).routes}
+    # The HTTP paths the app documents (routers included with include_router are not
+    # flattened into app.routes in every FastAPI version; the OpenAPI document lists them).
+    return set(create_app(Settings()).openapi()["paths"])
 
 
 @pytest.mark.parametrize("name", DOCKERFILES)

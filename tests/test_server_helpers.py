@@ -69,7 +69,7 @@ class LiveServer(Loopback):
         self.port = self.sock.getsockname()[1]
         self.settings = settings.model_copy(update={"host": "127.0.0.1", "port": self.port})
         self.server: DrainingServer = make_server(self.settings)
-        self.service = self.server.service
+        self.runtime = self.server.runtime
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
                                        daemon=True)
 
