@@ -1,6 +1,6 @@
 """One simulated headset session against a server: hello, frames at the sensor's clock, bye.
 
-The sender takes frames from a FrameSource in order and sends each at its slot on the
+The sender takes frames from a CaptureSource in order and sends each at its slot on the
 sensor's clock (``start + seq / fps``). A frame that is not ready at its slot (the renderer
 is slower than the sensor) goes out as soon as it is and counts as late; the clock then
 restarts from it, so a slow source is sent at the rate it manages, never faster than the
@@ -14,11 +14,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
 from robocal.client_sim import wire
-from robocal.client_sim.frames import FrameSource, SimFrame
+from robocal.client_sim.captures import Capture, CaptureSource
 from robocal.client_sim.records import FrameRecord
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
@@ -78,7 +79,7 @@ class SessionRun:
     by_seq: dict[int, FrameRecord] = field(default_factory=dict, repr=False)
 
 
-def encode_frame(frame: SimFrame, seq: int, codec: str, sensor: Sensor) -> bytes:
+def encode_frame(frame: Capture, seq: int, codec: str, sensor: Sensor) -> bytes:
     msg = wire.frame(seq, frame.t, frame.T_world_camera, frame.T_map_base, codec,
                      depth=frame.depth, points=frame.points, sensor=sensor)
     return wire.pack(msg)
@@ -115,34 +116,41 @@ async def open_session(cfg: ClientConfig, sensor: Sensor | None,
     return ws, first
 
 
-async def _receive(ws: ClientConnection, run: SessionRun, view: SessionObserver) -> None:
-    try:
+async def messages(ws: ClientConnection, on_garbage: Callable[[str], None]
+                   ) -> AsyncIterator[tuple[float, wire.ServerMessage]]:
+    """The server's messages as they arrive, each with when it was read (perf_counter), until
+    the socket closes; what is not a server message goes to ``on_garbage``."""
+    with contextlib.suppress(ConnectionClosed):
         async for data in ws:
             now = time.perf_counter()
             try:
                 msg = wire.parse(data)
             except wire.UnexpectedMessage as e:
-                run.session_errors.append(str(e))
-                view.on_error(str(e))
+                on_garbage(str(e))
                 continue
-            rec = run.by_seq.get(getattr(msg, "seq", None))  # type: ignore[arg-type]
-            if isinstance(msg, Result) and rec is not None:
-                rec.apply(msg, now)
-                view.on_answer(rec)
-            elif isinstance(msg, Error) and rec is not None:
-                rec.apply_error(msg)
-                view.on_error(f"seq {msg.seq}: {rec.error}")
-            else:
-                text = (f"{msg.code}: {msg.message}" if isinstance(msg, Error)
-                        else f"unexpected {msg.type} (seq {getattr(msg, 'seq', None)})")
-                run.session_errors.append(text)
-                view.on_error(text)
-    except ConnectionClosed:
-        pass
+            yield now, msg
+
+
+async def _receive(ws: ClientConnection, run: SessionRun, view: SessionObserver) -> None:
+    def session_error(text: str) -> None:
+        run.session_errors.append(text)
+        view.on_error(text)
+
+    async for now, msg in messages(ws, session_error):
+        rec = run.by_seq.get(getattr(msg, "seq", None))  # type: ignore[arg-type]
+        if isinstance(msg, Result) and rec is not None:
+            rec.apply(msg, now)
+            view.on_answer(rec)
+        elif isinstance(msg, Error) and rec is not None:
+            rec.apply_error(msg)
+            view.on_error(f"seq {msg.seq}: {rec.error}")
+        else:
+            session_error(f"{msg.code}: {msg.message}" if isinstance(msg, Error)
+                          else f"unexpected {msg.type} (seq {getattr(msg, 'seq', None)})")
     run.close_code = ws.close_code
 
 
-async def _send_all(ws: ClientConnection, cfg: ClientConfig, source: FrameSource,
+async def _send_all(ws: ClientConnection, cfg: ClientConfig, source: CaptureSource,
                     run: SessionRun, view: SessionObserver) -> None:
     period = 1.0 / run.target_rate_hz
     await asyncio.to_thread(source.wait_buffered, cfg.prefill)
@@ -193,7 +201,7 @@ def close_code_error(code: int | None) -> str | None:
     return None if code in (1000, None) else f"the server closed with code {code}"
 
 
-async def run_session(cfg: ClientConfig, source: FrameSource,
+async def run_session(cfg: ClientConfig, source: CaptureSource,
                       view: SessionObserver | None = None) -> SessionRun:
     """Play the source's frames to the server; returns every frame's record."""
     view = view or _Quiet()

@@ -24,7 +24,7 @@ from rich.console import Console
 from robocal.client_sim.client import DEFAULT_CODEC, SessionError
 from robocal.client_sim.render import RenderAhead, RenderSpec
 from robocal.client_sim.server_process import ServerProcess
-from robocal.client_sim.sim import SimOptions, play
+from robocal.client_sim.sim import SimOptions, exit_code, play
 from robocal.client_sim.view import verdict_text
 
 # A session whose room and walk were checked to show the robot throughout; any seed works,
@@ -84,6 +84,5 @@ def run_demo(opts: DemoOptions, console: Console | None = None) -> int:
         server.stop()
     console.print(verdict_text(summary))
     console.print(f"demo finished in {time.perf_counter() - t0:.1f} s")
-    passed = summary.fused is not None and summary.fused.passed and summary.errors == 0
-    return 0 if passed else 1
+    return exit_code(summary, require_verdict=True)
 

@@ -18,23 +18,28 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
 import numpy as np
 from pydantic import BaseModel
+from rich.console import Console
+from rich.live import Live
 from rich.table import Table
+from rich.text import Text
 from robocal.client_sim import wire
+from robocal.client_sim.captures import Capture
 from robocal.client_sim.client import (
     DEFAULT_CODEC,
     ClientConfig,
     SessionError,
     close_code_error,
     close_session,
+    messages,
     open_session,
 )
-from robocal.client_sim.frames import SimFrame
 from robocal.client_sim.summary import Percentiles, percentiles
 from websockets.exceptions import ConnectionClosed
 
@@ -111,7 +116,7 @@ class LoadReport(BaseModel):
     sessions: list[SessionReport]
 
 
-def prepare_frames(frames: list[SimFrame], codec: str, sensor: Sensor) -> list[Encoded]:
+def prepare_frames(frames: list[Capture], codec: str, sensor: Sensor) -> list[Encoded]:
     out = []
     for f in frames:
         msg = wire.frame(0, f.t, f.T_world_camera, f.T_map_base, codec, depth=f.depth,
@@ -121,7 +126,7 @@ def prepare_frames(frames: list[SimFrame], codec: str, sensor: Sensor) -> list[E
     return out
 
 
-def load_frames(opts: LoadOptions) -> tuple[list[SimFrame], Sensor, tuple[float, ...], str]:
+def load_frames(opts: LoadOptions) -> tuple[list[Capture], Sensor, tuple[float, ...], str]:
     """The frames to send, rendered in this process (before the test) or read."""
     if opts.dataset is not None:
         from robocal.client_sim.replay import DatasetReplay
@@ -151,24 +156,17 @@ async def _session(i: int, opts: LoadOptions, fps: float, frames: list[Encoded],
     sent_at: dict[int, float] = {}
 
     async def receive() -> None:
-        with contextlib.suppress(ConnectionClosed):
-            async for data in ws:
-                now = time.perf_counter()
-                try:
-                    msg = wire.parse(data)
-                except wire.UnexpectedMessage as e:
-                    stats.errors.append(str(e))
-                    continue
-                if isinstance(msg, Result) and msg.seq in sent_at:
-                    stats.answered += 1
-                    stats.dropped += msg.dropped
-                    stats.rtt_ms.append((now - sent_at[msg.seq]) * 1e3)
-                    stats.server_ms.append(msg.timing.total_ms)
-                    stats.answer_times.append(now)
-                elif isinstance(msg, Error):
-                    stats.errors.append(f"{msg.code}: {msg.message} (seq {msg.seq})")
-                else:
-                    stats.errors.append(f"unexpected {msg.type}")
+        async for now, msg in messages(ws, stats.errors.append):
+            if isinstance(msg, Result) and msg.seq in sent_at:
+                stats.answered += 1
+                stats.dropped += msg.dropped
+                stats.rtt_ms.append((now - sent_at[msg.seq]) * 1e3)
+                stats.server_ms.append(msg.timing.total_ms)
+                stats.answer_times.append(now)
+            elif isinstance(msg, Error):
+                stats.errors.append(f"{msg.code}: {msg.message} (seq {msg.seq})")
+            else:
+                stats.errors.append(f"unexpected {msg.type}")
         stats.close_code = ws.close_code
 
     receiver = asyncio.create_task(receive())
@@ -208,12 +206,57 @@ def _longest_wait(t_start: float, times: list[float]) -> float | None:
     return float(np.max(np.diff([t_start, *times])))
 
 
+@dataclass(frozen=True)
+class LoadProgress:
+    """The whole test's counts so far (every session together)."""
+
+    elapsed_s: float
+    sent: int
+    answered: int
+    dropped: int
+    errors: int
+
+    @classmethod
+    def of(cls, stats: list[SessionStats], t_start: float) -> LoadProgress:
+        return cls(elapsed_s=max(0.0, time.perf_counter() - t_start),
+                   sent=sum(s.sent for s in stats), answered=sum(s.answered for s in stats),
+                   dropped=sum(s.dropped for s in stats),
+                   errors=sum(len(s.errors) for s in stats))
+
+    def line(self) -> str:
+        return (f"{self.elapsed_s:5.1f} s: sent {self.sent}, answered {self.answered}, "
+                f"dropped {self.dropped}, errors {self.errors}")
+
+
+ProgressCallback = Callable[[LoadProgress], None]
+PROGRESS_PERIOD_S = 1.0
+
+
+async def _report_progress(stats: list[SessionStats], t_start: float,
+                           progress: ProgressCallback) -> None:
+    while True:
+        await asyncio.sleep(PROGRESS_PERIOD_S)
+        progress(LoadProgress.of(stats, t_start))
+
+
 async def run_load_async(opts: LoadOptions, frames: list[Encoded], sensor: Sensor,
-                         world_up: tuple[float, ...], fps: float, source: str) -> LoadReport:
+                         world_up: tuple[float, ...], fps: float, source: str,
+                         progress: ProgressCallback | None = None) -> LoadReport:
+    """The test; ``progress`` (if given) hears the counts every second and once at the end."""
     stats = [SessionStats(i) for i in range(opts.clients)]
     t_start = time.perf_counter() + 0.5  # time for every session to connect first
-    await asyncio.gather(*(_session(i, opts, fps, frames, sensor, world_up, t_start, s)
-                           for i, s in enumerate(stats)))
+    ticker = (asyncio.create_task(_report_progress(stats, t_start, progress))
+              if progress is not None else None)
+    try:
+        await asyncio.gather(*(_session(i, opts, fps, frames, sensor, world_up, t_start, s)
+                               for i, s in enumerate(stats)))
+    finally:
+        if ticker is not None:
+            ticker.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await ticker
+    if progress is not None:
+        progress(LoadProgress.of(stats, t_start))
     wall = time.perf_counter() - t_start
     sent = sum(s.sent for s in stats)
     answered = sum(s.answered for s in stats)
@@ -237,12 +280,40 @@ async def run_load_async(opts: LoadOptions, frames: list[Encoded], sensor: Senso
                   for s in stats])
 
 
-def run_load(opts: LoadOptions) -> LoadReport:
+def run_load(opts: LoadOptions, progress: ProgressCallback | None = None) -> LoadReport:
     wire.check_codec(opts.codec)
     frames, sensor, world_up, source = load_frames(opts)
     fps = opts.fps or sensor.rate_hz
     encoded = prepare_frames(frames, opts.codec, sensor)
-    return asyncio.run(run_load_async(opts, encoded, sensor, world_up, fps, source))
+    return asyncio.run(run_load_async(opts, encoded, sensor, world_up, fps, source, progress))
+
+
+class ProgressLine:
+    """``robocal load``'s live line: on a terminal one line redrawn each second (rich.live);
+    elsewhere (CI logs, a pipe) one plain line per second, so that a log shows the test
+    advancing too."""
+
+    def __init__(self, console: Console) -> None:
+        self.console = console
+        self.live: Live | None = None
+
+    def __enter__(self) -> ProgressLine:
+        if self.console.is_terminal:
+            self.live = Live(Text("connecting ..."), console=self.console,
+                             refresh_per_second=4, transient=False)
+            self.live.__enter__()
+        return self
+
+    def update(self, p: LoadProgress) -> None:
+        if self.live is not None:
+            self.live.update(Text(p.line()))
+        else:
+            self.console.print(p.line(), highlight=False)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.live is not None:
+            self.live.__exit__(None, None, None)
+            self.live = None
 
 
 def report_table(r: LoadReport) -> Table:

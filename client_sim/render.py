@@ -17,7 +17,7 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from robocal.client_sim.frames import SimFrame, Truth
+from robocal.client_sim.captures import Capture, Truth
 from robocal.client_sim.trajectory import Scenario, make_scenario
 from robocal.model.profiles import RobotProfile, load_profile
 from robocal.model.synth import Scene, SequencePlan, SynthConfig, build_room, tof_artefacts
@@ -81,14 +81,14 @@ class LiveRenderer:
         self.rng = np.random.default_rng([seed, 11])
         self.room = build_scenario_room(self.scene, scenario, self.rng)
 
-    def frame(self, k: int) -> SimFrame:
+    def frame(self, k: int) -> Capture:
         sc = self.scenario
         t = sc.t0 + k / sc.rate_hz
         T_map_base = sc.robot.pose(t)
         self.scene.set_robot_pose(T_map_base)
         dist, _ = self.scene.render(sc.head.pose(t))
         depth = tof_artefacts(dist, self.sensor, self.scene.cfg, self.rng)
-        return SimFrame(index=k, t=t, T_world_camera=sc.T_world_camera(t),
+        return Capture(index=k, t=t, T_world_camera=sc.T_world_camera(t),
                         T_map_base=sc.localisation.pose_for_frame(t), depth=depth,
                         truth=Truth(sc.T_map_world, T_map_base), sequence="live")
 
@@ -116,12 +116,10 @@ def _render_process(spec: RenderSpec, out: mp.Queue) -> None:
         scenario, sensor, profile = spec.make()
         renderer = LiveRenderer(scenario, sensor, profile, spec.cfg, spec.seed)
         for k in range(spec.n_frames):
-            t = time.perf_counter()
-            frame = renderer.frame(k)
-            out.put(("frame", frame, time.perf_counter() - t))
-        out.put(("end", None, 0.0))
+            out.put(("capture", renderer.frame(k)))
+        out.put(("end", None))
     except Exception as e:  # noqa: BLE001 - reported to the parent, which raises it
-        out.put(("error", f"{type(e).__name__}: {e}", 0.0))
+        out.put(("error", f"{type(e).__name__}: {e}"))
 
 
 class RenderError(RuntimeError):
@@ -129,7 +127,7 @@ class RenderError(RuntimeError):
 
 
 class RenderAhead:
-    """A FrameSource rendering in a child process, up to ``buffer`` frames ahead."""
+    """A CaptureSource rendering in a child process, up to ``buffer`` frames ahead."""
 
     def __init__(self, spec: RenderSpec, buffer: int = 256) -> None:
         self.spec = spec
@@ -143,9 +141,8 @@ class RenderAhead:
         self._q: mp.Queue = ctx.Queue(maxsize=max(1, buffer))
         self._proc = ctx.Process(target=_render_process, args=(spec, self._q), daemon=True,
                                  name="robocal-render")
-        self._ready: deque[SimFrame] = deque()
+        self._ready: deque[Capture] = deque()
         self._ended = False
-        self.render_s: list[float] = []  # seconds per rendered frame
 
     def start(self) -> None:
         self._proc.start()
@@ -155,7 +152,7 @@ class RenderAhead:
         if self._ended:
             return False
         try:
-            kind, item, seconds = self._q.get(timeout=timeout)
+            kind, item = self._q.get(timeout=timeout)
         except queue.Empty:
             if not self._proc.is_alive() and self._q.empty():
                 raise RenderError(
@@ -167,7 +164,6 @@ class RenderAhead:
             self._ended = True
             return False
         self._ready.append(item)
-        self.render_s.append(seconds)
         return True
 
     def wait_buffered(self, n: int, timeout: float | None = None) -> int:
@@ -179,11 +175,7 @@ class RenderAhead:
             self._pull(timeout=1.0 if left is None else min(left, 1.0))
         return len(self._ready)
 
-    @property
-    def buffered(self) -> int:
-        return len(self._ready)
-
-    def next(self, timeout: float | None = None) -> SimFrame | None:
+    def next(self, timeout: float | None = None) -> Capture | None:
         deadline = None if timeout is None else time.monotonic() + timeout
         while not self._ready and not self._ended:
             left = None if deadline is None else deadline - time.monotonic()

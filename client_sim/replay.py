@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from robocal.client_sim.frames import SimFrame, Truth
+from robocal.client_sim.captures import Capture, Truth
 from robocal.model.dataset import Dataset
 
 
@@ -24,7 +24,7 @@ def truth_of(extra: dict) -> Truth | None:
 
 
 class DatasetReplay:
-    """A FrameSource over a dataset directory (frames are read as they are asked for)."""
+    """A CaptureSource over a dataset directory (frames are read as they are asked for)."""
 
     def __init__(self, root: str | Path, limit: int | None = None) -> None:
         self.ds = Dataset(root)
@@ -41,15 +41,15 @@ class DatasetReplay:
     def wait_buffered(self, n: int, timeout: float | None = None) -> int:
         return self.n_frames - self._next  # read on demand: always ready
 
-    def frame(self, i: int) -> SimFrame:
+    def frame(self, i: int) -> Capture:
         f = self.ds.frame(i)
         label = self.ds.label(f.id)
-        return SimFrame(index=i, t=f.t, T_world_camera=f.T_world_camera,
+        return Capture(index=i, t=f.t, T_world_camera=f.T_world_camera,
                         T_map_base=f.T_map_base, depth=f.depth, points=f.points,
                         truth=truth_of(label.extra) if label is not None else None,
                         sequence=f.sequence)
 
-    def next(self, timeout: float | None = None) -> SimFrame | None:
+    def next(self, timeout: float | None = None) -> Capture | None:
         if self._next >= self.n_frames:
             return None
         self._next += 1

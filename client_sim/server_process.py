@@ -54,7 +54,7 @@ class ServerProcess(Loopback):
             prefix="robocal-serve-", suffix=".log", delete=False)
 
     def start(self) -> ServerProcess:
-        cmd = [sys.executable, "-m", "robocal.cli", "serve", "--host", "127.0.0.1",
+        cmd = [sys.executable, "-m", "robocal", "serve", "--host", "127.0.0.1",
                "--port", str(self.port)]
         if self.checkpoint is not None:
             cmd += ["--checkpoint", str(self.checkpoint)]

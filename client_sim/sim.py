@@ -9,6 +9,7 @@ from pathlib import Path
 
 from rich.console import Console
 from robocal.client_sim import wire
+from robocal.client_sim.captures import CaptureSource
 from robocal.client_sim.client import (
     DEFAULT_CODEC,
     ClientConfig,
@@ -16,7 +17,6 @@ from robocal.client_sim.client import (
     SessionRun,
     run_session,
 )
-from robocal.client_sim.frames import FrameSource
 from robocal.client_sim.plot import plot_session
 from robocal.client_sim.render import RenderAhead, RenderError, RenderSpec
 from robocal.client_sim.replay import DatasetReplay
@@ -44,14 +44,14 @@ class SimOptions:
     prefill: int | None = None  # None: LIVE_PREFILL live, nothing to wait for in a replay
 
 
-def make_source(opts: SimOptions) -> FrameSource:
+def make_source(opts: SimOptions) -> CaptureSource:
     if opts.dataset is not None:
         return DatasetReplay(opts.dataset, limit=opts.frames)
     return RenderAhead(RenderSpec(seed=opts.seed, n_frames=opts.frames or DEFAULT_LIVE_FRAMES,
                                   sensor=opts.sensor, rate_hz=opts.fps))
 
 
-def play(opts: SimOptions, source: FrameSource, console: Console, title: str
+def play(opts: SimOptions, source: CaptureSource, console: Console, title: str
          ) -> tuple[SessionRun, SessionSummary]:
     """Run one session with the live view; print and return its summary."""
     prefill = opts.prefill if opts.prefill is not None else (
@@ -76,8 +76,19 @@ def play(opts: SimOptions, source: FrameSource, console: Console, title: str
     return run, summary
 
 
+def exit_code(summary: SessionSummary, require_verdict: bool = False) -> int:
+    """0 if the session ran without errors and its fused calibration passed; 1 on errors or
+    a FAIL. A session with nothing to judge (no truth, nothing calibrated) is 0 for sim and,
+    with ``require_verdict`` (the demo, which exists to show a calibration), 1."""
+    if summary.errors:
+        return 1
+    if summary.fused is None:
+        return 1 if require_verdict else 0
+    return 0 if summary.fused.passed else 1
+
+
 def run_sim(opts: SimOptions, console: Console | None = None) -> int:
-    """The exit code: 0 if the session ran without errors, 1 if not."""
+    """The exit code (``exit_code``): 1 on errors or a FAIL, else 0."""
     console = console or Console()
     wire.check_codec(opts.codec)
     source = make_source(opts)
@@ -95,4 +106,4 @@ def run_sim(opts: SimOptions, console: Console | None = None) -> int:
     finally:
         source.close()
     console.print(verdict_text(summary))
-    return 1 if summary.errors else 0
+    return exit_code(summary)

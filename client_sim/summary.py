@@ -4,7 +4,7 @@ Pure arithmetic over FrameRecords (client_sim/records.py), unit-tested in
 tests/test_client_sim.py. The verdict on the calibration is the fused T_map_world of the last
 answered frame, scored at the robot (the worst over every position the robot took in that
 session) and in rotation; its error at the world's origin is reported beside it, not judged
-(client_sim/errors.py says why).
+(client_sim/pose_error.py says why).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from pydantic import BaseModel
-from robocal.client_sim.errors import worst_point_error
+from robocal.client_sim.pose_error import worst_point_error
 from robocal.client_sim.records import FrameRecord
 
 # The issue's bar for a good calibration: at the robot, and in rotation.

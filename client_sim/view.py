@@ -12,7 +12,12 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 from robocal.client_sim.records import FrameRecord
-from robocal.client_sim.summary import PASS_ANGLE_DEG, PASS_AT_ROBOT_M, SessionSummary
+from robocal.client_sim.summary import (
+    PASS_ANGLE_DEG,
+    PASS_AT_ROBOT_M,
+    SessionSummary,
+    send_rate,
+)
 
 
 def _num(v: float | None, fmt: str = ".1f") -> str:
@@ -76,14 +81,8 @@ class SessionView:
             self.console.print(f"[red]error[/red] {text}")
 
     # -- drawing --------------------------------------------------------------------------------
-    def send_rate(self) -> float | None:
-        if len(self.sent) < 2:
-            return None
-        span = self.sent[-1].sent_at - self.sent[0].sent_at
-        return (len(self.sent) - 1) / span if span > 0 else None
-
     def status(self) -> Text:
-        rate = self.send_rate()
+        rate = send_rate([r.sent_at for r in self.sent])
         kb = (sum(r.bytes for r in self.sent) / len(self.sent) / 1e3) if self.sent else 0.0
         line = Text()
         line.append(f"sent {len(self.sent)}/{self.n_frames}")

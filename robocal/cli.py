@@ -1,22 +1,190 @@
-"""The `robocal` command: one entry point, a subcommand per job."""
+"""The `robocal` command: one entry point, a subcommand per job.
+
+Every command imports what it needs inside its body: with only the ``client`` extra installed
+(no torch, no FastAPI) ``robocal --help``, ``robocal sim`` and ``robocal load`` still work.
+
+A user's mistake (a missing path, a bad option, an unreadable checkpoint, a taken port) ends
+in one line on stderr and exit code 2, never a traceback: commands check what the user gave
+and raise ``robocal.errors.UsageError``; ``Commands.main`` turns it, and click's own usage
+errors, into that line.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import sys
+from collections.abc import Iterator
+from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
+from typer.core import TyperGroup
 
 from robocal import __version__
+from robocal.errors import UsageError
+
+EXIT_CODES = """\b
+Exit codes:
+  0    done (sim, demo: the calibration passed or was not judged)
+  1    ran but failed: sim FAIL or errors, load errors, demo outside its bounds,
+       serve's model did not load
+  2    a usage error (a bad option, a missing path, an unreadable checkpoint,
+       a taken port, a missing extra): one line on stderr, no traceback
+  130  interrupted (Ctrl-C; train checkpoints first)"""
+
+
+def _one_line(text: str) -> str:
+    # pydantic and click messages may span lines; the contract is one line.
+    return " ".join(str(text).split())
+
+
+# click's exceptions, from wherever this typer takes click (newer ones carry their own copy).
+_click = sys.modules[typer.BadParameter.__module__]
+# click >= 8.2 raises this for a bare `robocal` (no_args_is_help); older ones exit by themselves.
+_NO_ARGS_IS_HELP: tuple[type[Exception], ...] = tuple(
+    e for e in (getattr(_click, "NoArgsIsHelpError", None),) if e is not None)
+
+
+def _fail(message: str) -> int:
+    print(f"robocal: error: {_one_line(message)}", file=sys.stderr)
+    return 2
+
+
+class Commands(TyperGroup):
+    """The command group, with the one place where a user's mistake becomes a line and exit 2.
+
+    It wraps ``main`` (not only the console script's entry), so that ``robocal``, ``python -m
+    robocal`` and typer's CliRunner in the tests all behave the same.
+    """
+
+    def main(self, args: Any = None, prog_name: str | None = None,
+             complete_var: str | None = None, standalone_mode: bool = True,
+             **extra: Any) -> Any:
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except UsageError as e:
+            code = _fail(str(e))
+        except _NO_ARGS_IS_HELP as e:  # bare `robocal`: the help
+            e.show()
+            code = e.exit_code
+        except _click.UsageError as e:  # click's own: a bad option, a missing argument
+            hint = f" (see '{e.ctx.command_path} --help')" if e.ctx is not None else ""
+            # typer validates choices with pydantic, whose messages start "Value error, ".
+            code = _fail(e.format_message().replace("Value error, ", "") + hint)
+        except _click.ClickException as e:
+            _fail(e.format_message())
+            code = e.exit_code
+        except _click.Abort:
+            print("robocal: aborted", file=sys.stderr)
+            code = 1
+        except ModuleNotFoundError as e:
+            # Commands import their extra's packages lazily; a client-only install that runs
+            # `robocal train` is an install to complete, not a bug to debug.
+            code = _fail(f"{e.name} is not installed: this command needs another of "
+                         "robocal's extras (pip install 'robocal[all]'; README, Install)")
+        code = code if isinstance(code, int) else 0
+        if standalone_mode:
+            sys.exit(code)
+        return code
+
 
 app = typer.Typer(
     name="robocal",
+    cls=Commands,
     help="Marker-less calibration between an AR headset and a mobile robot from depth data.",
+    epilog=EXIT_CODES,
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Plain help: rich markup would eat the [env var: ...] and [default: ...] brackets.
+    rich_markup_mode=None,
 )
+
+
+# -- fixed choices: Enums, so that --help lists them and typer refuses anything else --------
+# Written out here rather than read from the libraries, so that --help imports none of them;
+# tests/test_cli.py checks that they match.
+
+
+# StrEnum's functional form: each member's value is its name.
+Device = StrEnum("Device", ["auto", "cpu", "cuda"])
+TrainConfigName = StrEnum("TrainConfigName", ["cpu", "paper"])
+Heading = StrEnum("Heading", ["bins", "direct"])
+SensorPreset = StrEnum("SensorPreset", ["hl2_longthrow", "hl2_ahat", "hl1_longthrow"])
+Codec = StrEnum("Codec", ["rvl", "zstd", "lz4", "png", "raw", "points"])
+LogLevel = StrEnum("LogLevel", ["debug", "info", "warning", "error"])
+
+
+# -- checks of what the user gave -------------------------------------------------------------
+
+
+def _dataset(path: Path, what: str) -> Path:
+    """``path`` if it is a dataset directory (docs/dataset.md: it holds meta.json)."""
+    if not path.exists():
+        raise UsageError(f"{what} {path}: no such directory")
+    if not (path / "meta.json").is_file():
+        raise UsageError(f"{what} {path}: not a dataset (no meta.json)")
+    return path
+
+
+def _file(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise UsageError(f"{what} {path}: no such file")
+    return path
+
+
+def _new_file(path: Path | None, what: str) -> None:
+    """An output file's folder must exist: found out after a long run, it would lose it."""
+    if path is not None and not path.parent.is_dir():
+        raise UsageError(f"{what} {path}: no folder {path.parent}")
+
+
+def _ws_url(url: str) -> str:
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    if parts.scheme not in ("ws", "wss") or not parts.netloc:
+        raise UsageError(f"--url {url!r}: give the server's WebSocket, "
+                         "ws://HOST:PORT/v1/stream (or wss://)")
+    return url
+
+
+def _checkpoint(path: Path | None) -> None:
+    """A checkpoint the user named must load; None (the shipped weights) must be shipped.
+
+    Read here, before a progress bar opens, so that the one line is all that shows;
+    model/checkpoint.py raises UsageError for a missing, corrupt or foreign file. Cheap: the
+    weights are a few MB.
+    """
+    if path is None:
+        from robocal.model.detector import DEFAULT_WEIGHTS
+
+        if not DEFAULT_WEIGHTS.is_file():
+            raise UsageError(f"no shipped weights at {DEFAULT_WEIGHTS}: pass --checkpoint")
+        return
+    from robocal.model.checkpoint import load_checkpoint
+
+    load_checkpoint(path, "cpu")
+
+
+def _device(device: Device) -> str:
+    if device is Device.cuda:
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UsageError("--device cuda: CUDA is not available here (use cpu or auto)")
+    return device.value
+
+
+@contextlib.contextmanager
+def _refused(*kinds: type[Exception]) -> Iterator[None]:
+    """Where a library refuses the user's input (an existing output, an unknown robot)."""
+    try:
+        yield
+    except kinds as e:
+        raise UsageError(str(e).strip("'\"")) from e
 
 
 def _version(value: bool) -> None:
@@ -33,6 +201,9 @@ def _root(
     pass
 
 
+# -- the detector: data, training, evaluation -------------------------------------------------
+
+
 @app.command()
 def synth(
     out: Annotated[Path, typer.Option(help="New dataset directory to write.")],
@@ -40,8 +211,8 @@ def synth(
     seed: Annotated[int, typer.Option(help="Random seed: the same seed, identical files.")] = 0,
     robot: Annotated[str, typer.Option(help="Built-in robot profile name or a profile JSON path.")]
     = "husky_iiwa",
-    sensor: Annotated[str, typer.Option(help="hl2_longthrow, hl2_ahat or hl1_longthrow.")]
-    = "hl2_longthrow",
+    sensor: Annotated[SensorPreset, typer.Option(help="Sensor preset.")]
+    = SensorPreset.hl2_longthrow,
     workers: Annotated[int, typer.Option(min=1, help="Parallel rendering processes.")] = 1,
     frames_per_sequence: Annotated[int, typer.Option(min=1, help="Frames per room/session.")]
     = 10,
@@ -60,10 +231,6 @@ def synth(
                                "cabinet, a Husky alone) where the robot would be.")] = 0.0,
 ) -> None:
     """Render synthetic headset depth frames of the robot in randomised rooms."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-    from robocal.model.synth import SynthConfig, generate
-
     over: dict = {"frames_per_sequence": frames_per_sequence, "p_decoy": decoys}
     if robot_absent is not None:
         over["p_robot_absent"] = robot_absent
@@ -73,8 +240,13 @@ def synth(
                              ("--boxes", "n_boxes", boxes)):
         if value is not None:
             if not 0 <= value[0] <= value[1]:
-                raise typer.BadParameter(f"{name} needs 0 <= min <= max, got {value}")
+                raise UsageError(f"{name} needs 0 <= min <= max, got {value}")
             over[key] = tuple(value)
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from robocal.model.synth import SynthConfig, generate
+
     cfg = SynthConfig(**over)
     with Progress("[progress.description]{task.description}", BarColumn(),
                   MofNCompleteColumn(), "{task.fields[rate]}", TimeRemainingColumn()) as bar:
@@ -86,11 +258,9 @@ def synth(
             if t.elapsed:
                 bar.update(task, rate=f"{t.completed / t.elapsed:.1f} frames/s")
 
-        try:
-            summary = generate(out, frames, seed, robot=robot, sensor=sensor, workers=workers,
-                               cfg=cfg, progress=advance)
-        except (FileExistsError, ValueError) as e:
-            raise typer.BadParameter(str(e)) from e
+        with _refused(FileExistsError, ValueError):  # an existing output, an unknown robot
+            summary = generate(out, frames, seed, robot=robot, sensor=sensor.value,
+                               workers=workers, cfg=cfg, progress=advance)
     typer.echo(f"{summary['frames']} frames in {summary['seconds']:.1f} s "
                f"({summary['frames_per_s']:.1f} frames/s, {workers} workers) -> {out}")
     typer.echo(json.dumps(dataset_stats(out)))
@@ -100,18 +270,18 @@ def synth(
 def train(
     data: Annotated[Path, typer.Option(help="Training dataset directory.")],
     out: Annotated[Path, typer.Option(help="Run directory: checkpoints, metrics, loss curve.")],
-    config: Annotated[str, typer.Option(help="paper (the seed paper's schedule) or cpu.")]
-    = "cpu",
+    config: Annotated[TrainConfigName, typer.Option(
+        help="paper (the seed paper's schedule) or cpu.")] = TrainConfigName.cpu,
     resume: Annotated[bool, typer.Option(help="Go on from OUT/last.pt.")] = False,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    device: Annotated[Device, typer.Option(help="Where to train.")] = Device.auto,
     val: Annotated[Path | None, typer.Option(help="Validation dataset (best.pt by its loss).")]
     = None,
-    heading: Annotated[str | None, typer.Option(help="Override the heading head: bins/direct.")]
+    heading: Annotated[Heading | None, typer.Option(help="Override the heading head.")]
     = None,
-    iterations: Annotated[int | None, typer.Option(help="Override the schedule's length.")]
-    = None,
-    threads: Annotated[int | None, typer.Option(help="Torch threads (default: all cores).")]
-    = None,
+    iterations: Annotated[int | None, typer.Option(min=1, help="Override the schedule's "
+                                                               "length.")] = None,
+    threads: Annotated[int | None, typer.Option(min=1, help="Torch threads (default: all "
+                                                            "cores).")] = None,
     max_minutes: Annotated[float | None, typer.Option(help="Stop (and checkpoint) after this.")]
     = None,
     init: Annotated[Path | None, typer.Option(help="Fine-tune: start from these weights.")]
@@ -121,17 +291,23 @@ def train(
     = None,
 ) -> None:
     """Train the detector on a dataset (Ctrl-C checkpoints; --resume goes on)."""
+    # Everything the user gave is checked before the run directory is created.
+    _dataset(data, "--data")
+    if val is not None:
+        _dataset(val, "--val")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    dev = _device(device)
+
     from robocal.model.train import train as run_train
 
-    model_over = {"heading": heading} if heading else None
+    model_over = {"heading": heading.value} if heading else None
     train_over = {k: v for k, v in {"iterations": iterations, "threads": threads, "lr": lr,
                                     "time_budget_min": time_budget}.items() if v is not None}
-    try:
-        res = run_train(data, config, out, resume=resume, device=device, val_dir=val,
+    with _refused(FileExistsError, ValueError):  # OUT/last.pt without --resume, no labels
+        res = run_train(data, config.value, out, resume=resume, device=dev, val_dir=val,
                         max_minutes=max_minutes, model_overrides=model_over,
                         train_overrides=train_over or None, init_from=init)
-    except (FileExistsError, ValueError) as e:
-        raise typer.BadParameter(str(e)) from e
     typer.echo(f"stopped ({res.stopped}) at iteration {res.iteration}; last: {res.last}"
                + (f", best: {res.best} (val {res.best_val:.4f})" if res.best else ""))
 
@@ -143,13 +319,18 @@ def eval_(
     = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics here.")]
     = None,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    device: Annotated[Device, typer.Option(help="Where to run the detector.")] = Device.auto,
     min_points: Annotated[int, typer.Option(help="Robots with fewer points are 'hard'.")] = 100,
-    limit: Annotated[int | None, typer.Option(help="Only the first N frames.")] = None,
-    threads: Annotated[int | None, typer.Option(help="Torch threads (default: all cores).")]
-    = None,
+    limit: Annotated[int | None, typer.Option(min=1, help="Only the first N frames.")] = None,
+    threads: Annotated[int | None, typer.Option(min=1, help="Torch threads (default: all "
+                                                            "cores).")] = None,
 ) -> None:
     """Score the detector: AP@0.25/0.5, recall, pose and heading errors, latency."""
+    _dataset(data, "--data")
+    _new_file(json_out, "--json")
+    _checkpoint(checkpoint)
+    dev = _device(device)
+
     from rich.progress import Progress
 
     from robocal.model.evaluate import evaluate, write_json
@@ -160,7 +341,7 @@ def eval_(
         torch.set_num_threads(threads)
     with Progress() as bar:
         task = bar.add_task("evaluating", total=limit or len(list((data / "frames").glob("*"))))
-        m = evaluate(data, checkpoint, device=device, min_points=min_points, limit=limit,
+        m = evaluate(data, checkpoint, device=dev, min_points=min_points, limit=limit,
                      progress=lambda n: bar.advance(task, n))
     typer.echo(m.table())
     if json_out:
@@ -173,9 +354,15 @@ def mine(
     json_out: Annotated[Path, typer.Option("--json", help="Write the scores here.")],
     checkpoint: Annotated[Path | None, typer.Option(help="Default: the shipped weights.")]
     = None,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    device: Annotated[Device, typer.Option(help="Where to run the detector.")] = Device.auto,
 ) -> None:
     """Score every robot-free frame: where the detector fires without a robot (hard negatives)."""
+    for d in data:
+        _dataset(d, "dataset")
+    _new_file(json_out, "--json")
+    _checkpoint(checkpoint)
+    dev = _device(device)
+
     import numpy as np
     from rich.progress import Progress
 
@@ -183,14 +370,10 @@ def mine(
     from robocal.model.mining import mine as run_mine
     from robocal.model.mining import write_scores
 
-    try:
-        total = sum(len(Dataset(d)) for d in data)
-        with Progress() as bar:
-            task = bar.add_task("mining", total=total)
-            scores = run_mine(checkpoint, data, device=device,
-                              progress=lambda n: bar.advance(task, n))
-    except (FileNotFoundError, ValueError) as e:
-        raise typer.BadParameter(str(e)) from e
+    total = sum(len(Dataset(d)) for d in data)
+    with Progress() as bar:
+        task = bar.add_task("mining", total=total)
+        scores = run_mine(checkpoint, data, device=dev, progress=lambda n: bar.advance(task, n))
     write_scores(scores, json_out, checkpoint)
     for root, s in scores.items():
         v = np.array(list(s.values()))
@@ -210,14 +393,18 @@ def mix(
     = 3,
 ) -> None:
     """Mix datasets into one for training, repeating robot frames and mined hard negatives."""
+    for d in data:
+        _dataset(d, "dataset")
+    if hard is not None:
+        _file(hard, "--hard")
+
     from robocal.model.mining import build_mix, read_scores
 
-    try:
+    # An existing output, datasets that differ, scores that are not `robocal mine`'s.
+    with _refused(FileExistsError, ValueError):
         scores = read_scores(hard) if hard else None
         counts = build_mix(out, data, robot_repeats=robot_repeats, hard=scores,
                            hard_threshold=hard_threshold, hard_repeats=hard_repeats)
-    except (FileExistsError, FileNotFoundError, ValueError) as e:
-        raise typer.BadParameter(str(e)) from e
     typer.echo(json.dumps(counts))
 
 
@@ -227,134 +414,148 @@ def export(
     out: Annotated[Path, typer.Argument(help="Where to write the inference-only weights.")],
 ) -> None:
     """Strip a training checkpoint to inference weights (what model/weights/ ships)."""
-    from robocal.model.train import export_weights
+    from robocal.model.checkpoint import export_weights  # UsageError for a bad checkpoint
 
     path = export_weights(checkpoint, out)
     typer.echo(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")
 
 
+# -- the server and its clients ---------------------------------------------------------------
+
+
 @app.command()
 def serve(
-    host: Annotated[str | None, typer.Option(help="Address to bind [env ROBOCAL_HOST; "
-                                                   "default 127.0.0.1].")] = None,
-    port: Annotated[int | None, typer.Option(help="Port [env ROBOCAL_PORT; default 8000].")]
-    = None,
+    host: Annotated[str | None, typer.Option(
+        help="Address to bind.", envvar="ROBOCAL_HOST", show_envvar=True,
+        show_default="127.0.0.1")] = None,
+    port: Annotated[int | None, typer.Option(
+        min=0, max=65535, help="Port.", envvar="ROBOCAL_PORT", show_envvar=True,
+        show_default="8000")] = None,
     checkpoint: Annotated[Path | None, typer.Option(
-        help="Detector checkpoint [env ROBOCAL_CHECKPOINT; default: shipped weights].")]
-    = None,
-    device: Annotated[str | None, typer.Option(
-        help="auto, cpu or cuda [env ROBOCAL_DEVICE; default auto].")] = None,
+        help="Detector checkpoint.", envvar="ROBOCAL_CHECKPOINT", show_envvar=True,
+        show_default="the shipped weights")] = None,
+    device: Annotated[Device | None, typer.Option(
+        help="Where the detector runs.", envvar="ROBOCAL_DEVICE", show_envvar=True,
+        show_default="auto")] = None,
     token: Annotated[str | None, typer.Option(
-        help="Bearer token clients must send [env ROBOCAL_TOKEN; default none].")] = None,
+        help="Bearer token clients must send.", envvar="ROBOCAL_TOKEN", show_envvar=True,
+        show_default="none: no authentication")] = None,
     record: Annotated[Path | None, typer.Option(
         "--record", help="Write every frame and its detection (a proposed label) into this "
-                         "dataset directory [env ROBOCAL_RECORD_DIR].")] = None,
+                         "dataset directory.", envvar="ROBOCAL_RECORD_DIR", show_envvar=True,
+        show_default="no recording")] = None,
+    log_level: Annotated[LogLevel | None, typer.Option(
+        help="Log level.", envvar="ROBOCAL_LOG_LEVEL", show_envvar=True,
+        show_default="info")] = None,
 ) -> None:
     """Serve the detector and calibration over HTTP and WebSocket (PROTOCOL.md v1).
 
-    Every setting is also a ROBOCAL_* environment variable (see server/settings.py); options
-    given here win over the environment.
+    Every setting is also a ROBOCAL_* environment variable (server/settings.py: limits,
+    batching, calibration tolerances, more than these options); an option given here wins
+    over the environment.
     """
     from pydantic import ValidationError
 
-    from robocal.server.serve import run
     from robocal.server.settings import Settings
 
-    given = dict(host=host, port=port, checkpoint=checkpoint, device=device, token=token,
-                 record_dir=record)
+    given = dict(host=host, port=port, checkpoint=checkpoint, token=token, record_dir=record,
+                 device=device.value if device else None,
+                 log_level=log_level.value if log_level else None)
     try:
         settings = Settings(**{k: v for k, v in given.items() if v is not None})
     except ValidationError as e:
-        raise typer.BadParameter(str(e)) from e
-    if settings.record_dir is not None:
-        from robocal.server.recorder import check_record_dir
+        raise UsageError("; ".join(f"ROBOCAL_{'_'.join(map(str, err['loc'])).upper()}: "
+                                   f"{err['msg']}" for err in e.errors())) from e
+    from robocal.server.serve import run
 
-        try:
-            check_record_dir(settings.record_dir)
-        except ValueError as e:
-            raise typer.BadParameter(str(e)) from e
-    if settings.checkpoint is not None and not settings.checkpoint.exists():
-        raise typer.BadParameter(f"checkpoint not found: {settings.checkpoint}")
-    if settings.checkpoint is None:
-        from robocal.model.detector import DEFAULT_WEIGHTS
-
-        if not DEFAULT_WEIGHTS.exists():
-            raise typer.BadParameter(f"no shipped weights at {DEFAULT_WEIGHTS} yet: pass "
-                                     "--checkpoint (or ROBOCAL_CHECKPOINT)")
+    # run() checks the port, the checkpoint and --record before it loads anything
+    # (server/serve.py, preflight); what it finds wrong is a UsageError, as here.
     raise typer.Exit(run(settings))
 
 
 def _console():
     """The rich Console of sim, load and demo (rich imported lazily, as every command does)."""
-    import sys
-
     from rich.console import Console
 
     # Not a terminal (CI, a pipe): wide enough for one table row per line.
     return Console() if sys.stdout.isatty() else Console(width=140)
 
 
+URL_HELP = "The server's stream, ws://HOST:PORT/v1/stream (or wss://)."
+
+
 @app.command()
 def sim(
-    url: Annotated[str, typer.Option(help="The server's stream, ws://HOST:PORT/v1/stream.")],
+    url: Annotated[str, typer.Option(help=URL_HELP)],
     token: Annotated[str | None, typer.Option(help="Bearer token, if the server wants one.")]
     = None,
-    fps: Annotated[float | None, typer.Option(help="Frames per second (default: the "
-                                                    "sensor's: 5 long throw, 45 AHAT).")]
-    = None,
+    fps: Annotated[float | None, typer.Option(min=0.1, help="Frames per second (default: the "
+                                                            "sensor's: 5 long throw, 45 "
+                                                            "AHAT).")] = None,
     frames: Annotated[int | None, typer.Option(min=1, help="Frames to send (default: 60 "
                                                            "live, all of a dataset).")] = None,
-    codec: Annotated[str, typer.Option(help="Depth codec: rvl, zstd, lz4, png, raw, or "
-                                            "points (a float32 cloud).")] = "rvl",
+    codec: Annotated[Codec, typer.Option(help="Depth codec, or points (a float32 cloud).")]
+    = Codec.rvl,
     dataset: Annotated[Path | None, typer.Option(help="Replay this dataset instead of "
                                                       "rendering live.")] = None,
-    sensor: Annotated[str, typer.Option(help="Live: hl2_longthrow, hl2_ahat or "
-                                             "hl1_longthrow.")] = "hl2_longthrow",
+    sensor: Annotated[SensorPreset, typer.Option(help="Live: the sensor preset.")]
+    = SensorPreset.hl2_longthrow,
     seed: Annotated[int, typer.Option(help="Live: the session's room and walk.")] = 0,
     plot: Annotated[Path | None, typer.Option(help="Save error and latency per frame "
                                                    "(PNG).")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the summary here.")]
     = None,
 ) -> None:
-    """Play a simulated headset session against a server; errors against the truth, live."""
+    """Play a simulated headset session against a server; errors against the truth, live.
+    Exit 1 on errors or when the fused calibration is judged FAIL."""
+    _ws_url(url)
+    if dataset is not None:
+        _dataset(dataset, "--dataset")
+    _new_file(json_out, "--json")
+
     from robocal.client_sim.sim import SimOptions, run_sim
 
-    opts = SimOptions(url=url, token=token, fps=fps, frames=frames, codec=codec,
-                      dataset=dataset, sensor=sensor, seed=seed, plot=plot, json_out=json_out)
-    try:
-        code = run_sim(opts, _console())
-    except ValueError as e:  # a bad codec or dataset
-        raise typer.BadParameter(str(e)) from e
-    raise typer.Exit(code)
+    opts = SimOptions(url=url, token=token, fps=fps, frames=frames, codec=codec.value,
+                      dataset=dataset, sensor=sensor.value, seed=seed, plot=plot,
+                      json_out=json_out)
+    raise typer.Exit(run_sim(opts, _console()))
 
 
 @app.command()
 def load(
-    url: Annotated[str, typer.Option(help="The server's stream, ws://HOST:PORT/v1/stream.")],
+    url: Annotated[str, typer.Option(help=URL_HELP)],
     clients: Annotated[int, typer.Option(min=1, help="Concurrent sessions.")] = 8,
     duration: Annotated[float, typer.Option(min=0.1, help="Seconds each session sends.")]
     = 30.0,
-    fps: Annotated[float | None, typer.Option(help="Frames per second per session "
-                                                    "(default: the sensor's).")] = None,
-    codec: Annotated[str, typer.Option(help="Depth codec (see robocal sim).")] = "rvl",
+    fps: Annotated[float | None, typer.Option(min=0.1, help="Frames per second per session "
+                                                            "(default: the sensor's).")] = None,
+    codec: Annotated[Codec, typer.Option(help="Depth codec, or points (a float32 cloud).")]
+    = Codec.rvl,
     token: Annotated[str | None, typer.Option(help="Bearer token.")] = None,
     dataset: Annotated[Path | None, typer.Option(help="Send this dataset's frames "
                                                       "(default: render 10).")] = None,
-    sensor: Annotated[str, typer.Option(help="Sensor preset of rendered frames.")]
-    = "hl2_longthrow",
+    sensor: Annotated[SensorPreset, typer.Option(help="Sensor preset of rendered frames.")]
+    = SensorPreset.hl2_longthrow,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the report here.")]
     = None,
 ) -> None:
-    """Load-test a server: N sessions; latency percentiles, throughput, drops; exit 1 on errors."""
-    from robocal.client_sim.load import LoadOptions, report_table, run_load
+    """Load-test a server: N sessions; latency percentiles, throughput, drops, live progress;
+    exit 1 on errors."""
+    _ws_url(url)
+    if dataset is not None:
+        _dataset(dataset, "--dataset")
+    _new_file(json_out, "--json")
+
+    from robocal.client_sim.load import LoadOptions, ProgressLine, report_table, run_load
 
     console = _console()
-    opts = LoadOptions(url=url, clients=clients, duration_s=duration, fps=fps, codec=codec,
-                       token=token, dataset=dataset, sensor=sensor)
-    try:
-        report = run_load(opts)
-    except ValueError as e:
-        raise typer.BadParameter(str(e)) from e
+    opts = LoadOptions(url=url, clients=clients, duration_s=duration, fps=fps,
+                       codec=codec.value, token=token, dataset=dataset, sensor=sensor.value)
+    console.print(f"robocal load: preparing {opts.frames} frames "
+                  f"({'from ' + str(dataset) if dataset else 'rendering ' + sensor.value}), "
+                  f"then {clients} sessions for {duration:g} s -> {url}")
+    with ProgressLine(console) as progress:
+        report = run_load(opts, progress=progress.update)
     console.print(report_table(report))
     if json_out is not None:
         json_out.write_text(report.model_dump_json(indent=2))
@@ -375,6 +576,8 @@ def demo(
 ) -> None:
     """Start a server on loopback, stream a simulated headset to it, show the calibration
     converge; exit 0 if it ends within 5 cm (at the robot) and 2 degrees of the truth."""
+    _checkpoint(checkpoint)
+
     from robocal.client_sim.demo import DemoOptions, run_demo
 
     given = {k: v for k, v in {"frames": frames, "seed": seed}.items() if v is not None}
@@ -382,16 +585,19 @@ def demo(
                               _console()))
 
 
+# -- labeling ---------------------------------------------------------------------------------
+
+
 @app.command()
 def label(
     data: Annotated[Path, typer.Argument(help="Dataset directory (robocal synth, serve "
                                               "--record).")],
-    port: Annotated[int, typer.Option(help="Port of the page.")] = 8001,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Port of the page.")] = 8001,
     host: Annotated[str, typer.Option(help="Address to bind (no authentication: keep it "
                                            "on loopback).")] = "127.0.0.1",
     checkpoint: Annotated[Path | None, typer.Option(help="Detector for pre-labels (a box to "
                                                          "accept with Enter).")] = None,
-    device: Annotated[str, typer.Option(help="Pre-label device: auto, cpu or cuda.")] = "cpu",
+    device: Annotated[Device, typer.Option(help="Pre-label device.")] = Device.cpu,
     max_height: Annotated[float | None, typer.Option(help="Points higher above the base are "
                                                           "not the robot (m; default 2.5).")]
     = None,
@@ -409,20 +615,25 @@ def label(
     """Label robot boxes in a dataset's point clouds: a local web page (3 clicks on the base's
     corners), or one frame headless with --frame and --corners (docs/labeling.md)."""
     if (frame is None) != (corners is None):
-        raise typer.BadParameter("--frame and --corners go together")
-    if checkpoint is not None and not checkpoint.exists():
-        raise typer.BadParameter(f"checkpoint not found: {checkpoint}")
-    try:
-        if frame is not None:
-            from robocal.labeler.cli import dumps, headless
+        raise UsageError("--frame and --corners go together")
+    _dataset(data, "DATA")
+    if checkpoint is not None and not checkpoint.is_file():
+        raise UsageError(f"--checkpoint {checkpoint}: checkpoint not found")
+    if frame is not None:
+        from robocal.labeler.cli import dumps, headless
 
-            typer.echo(dumps(headless(data, frame, corners, front, flip, dry_run, max_height)))
-            return
-        from robocal.labeler.serve import make_app, run
+        # Corners that are not 9 numbers, an unknown frame, clicks on a line.
+        with _refused(KeyError, ValueError):
+            box = headless(data, frame, corners, front, flip, dry_run, max_height)
+        typer.echo(dumps(box))
+        return
+    from robocal.ports import check_port_free
 
-        app_ = make_app(data, checkpoint, device=device, max_height_m=max_height)
-    except (FileNotFoundError, KeyError, ValueError) as e:
-        raise typer.BadParameter(str(e).strip("'\"")) from e
+    check_port_free(host, port)  # before the dataset and the detector load
+    from robocal.labeler.serve import make_app, run
+
+    with _refused(FileNotFoundError, ValueError):
+        app_ = make_app(data, checkpoint, device=_device(device), max_height_m=max_height)
     run(app_, host, port)
 
 
@@ -440,7 +651,7 @@ def dataset_stats(root: Path) -> dict:
 
 
 def main() -> None:
-    app()
+    app(prog_name="robocal")  # Commands.main exits with the command's code
 
 
 if __name__ == "__main__":

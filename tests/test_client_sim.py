@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from robocal.client_sim.captures import Truth
 from robocal.client_sim.client import ClientConfig, SessionError, run_session
-from robocal.client_sim.errors import calibration_error, point_error, worst_point_error
-from robocal.client_sim.frames import Truth
-from robocal.client_sim.load import LoadOptions, prepare_frames, run_load_async
+from robocal.client_sim.load import LoadOptions, LoadProgress, prepare_frames, run_load_async
+from robocal.client_sim.pose_error import calibration_error, point_error, worst_point_error
 from robocal.client_sim.records import FrameRecord
 from robocal.client_sim.render import LiveRenderer, RenderAhead, RenderSpec
 from robocal.client_sim.replay import DatasetReplay
@@ -291,8 +291,14 @@ def test_load_test_report(server, two_sequences: Path) -> None:
     opts = LoadOptions(url=server.ws, clients=3, duration_s=1.2, fps=5.0, token="sim-token",
                        grace_s=20.0)
     encoded = prepare_frames(frames, "rvl", src.sensor)
-    r = asyncio.run(run_load_async(opts, encoded, src.sensor, src.world_up, 5.0, "test"))
+    seen: list[LoadProgress] = []
+    r = asyncio.run(run_load_async(opts, encoded, src.sensor, src.world_up, 5.0, "test",
+                                   progress=seen.append))
     assert r.errors == 0 and r.frames_sent == 18 and r.offered_fps == 15.0
+    # Live progress: about once a second while it runs, then the final counts.
+    assert len(seen) >= 2 and [p.sent for p in seen] == sorted(p.sent for p in seen)
+    assert (seen[-1].sent, seen[-1].answered, seen[-1].errors) == (18, r.answered, 0)
+    assert "sent 18" in seen[-1].line()
     assert [s.sent for s in r.sessions] == [6, 6, 6]
     assert r.answered + r.unanswered == 18 and r.answered >= 3
     assert r.dropped <= r.unanswered
@@ -335,7 +341,8 @@ def test_sim_command_replays_and_plots(server, two_sequences: Path, tmp_path: Pa
                                    "--dataset", str(two_sequences), "--fps", "10",
                                    "--plot", str(tmp_path / "s.png"),
                                    "--json", str(tmp_path / "s.json")])
-    assert res.exit_code == 0, res.output
+    # The random model's fused calibration is judged, and fails: sim says FAIL and exits 1.
+    assert res.exit_code == (1 if "FAIL" in res.output else 0), res.output
     assert "summary" in res.output and "round trip ms" in res.output
     assert (tmp_path / "s.png").stat().st_size > 10_000
     summary = json.loads((tmp_path / "s.json").read_text())

@@ -1,7 +1,10 @@
-"""What a simulated headset sends, and the truth it keeps to score the answers.
+"""What a simulated headset captures, and the truth it keeps to score the answers.
 
-A frame source (live renderer or dataset replay) yields ``SimFrame``s in order; the session
-client (client_sim/client.py) sends them and pairs each answer with the frame's ``Truth``.
+A ``Capture`` is one depth image (or point cloud) with the poses of its instant: what goes
+out as one protocol ``frame`` message. (It is called a capture, not a frame, because
+"frame" already means the wire message, a dataset's stored frame and a coordinate frame.)
+A ``CaptureSource`` (live renderer or dataset replay) yields captures in order; the session
+client (client_sim/client.py) sends them and pairs each answer with the capture's ``Truth``.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ class Truth:
 
 
 @dataclass(frozen=True)
-class SimFrame:
+class Capture:
     index: int  # position in the source
     t: float  # capture time, sensor clock (s)
     T_world_camera: np.ndarray  # (4,4) what the headset's tracking reports
@@ -37,8 +40,8 @@ class SimFrame:
     sequence: str = ""  # a new sequence is a new headset session: the calibration restarts
 
 
-class FrameSource(Protocol):
-    """Frames in order. ``next`` blocks until the next frame is ready; None once finished."""
+class CaptureSource(Protocol):
+    """Captures in order. ``next`` blocks until the next frame is ready; None once finished."""
 
     sensor: Sensor
     world_up: tuple[float, float, float]
@@ -52,6 +55,6 @@ class FrameSource(Protocol):
         """Block until ``n`` frames are ready (or the source ends); how many are ready."""
         ...
 
-    def next(self, timeout: float | None = None) -> SimFrame | None: ...
+    def next(self, timeout: float | None = None) -> Capture | None: ...
 
     def close(self) -> None: ...
