@@ -1,0 +1,362 @@
+"""Refine a detection to the robot's surface, and verify that the robot is what was seen.
+
+    fitter = PoseFitter(load_robot_model(profile))
+    fit = fitter.fit(cloud_upright, det.T_upright_base, joints=None)
+    fit.T_upright_base, fit.cov, fit.verified, fit.rmse_m, fit.inlier_frac, fit.coverage
+
+Everything happens in the upright frame (z = up, the camera at the origin), with 4 degrees of
+freedom (x, y, z, yaw): gravity is known from the headset, so roll and pitch are not guessed.
+
+Refinement: robust (Geman-McClure) point-to-plane ICP of the model's *visible* surface
+(z-buffered from the camera) to the observed points near the detection. The correspondences run
+from the model to the cloud, so clutter, the floor and an arm whose pose is unknown (left out
+of the model) pull on nothing. Several starts (the detector's yaw and its flip, then more where
+the best is weak) recover a start outside the basin and a heading taken backwards; the best is
+the one whose surface the depth explains best.
+
+Verification asks whether the posed model explains the depth along the camera's own rays: for
+each visible model point, the measured point on (nearly) the same ray is on the surface
+(covered), in front of it (occluded: something nearer hides the robot), or behind it (seen
+through: free space where the robot's surface would stand: strong evidence against it).
+With ``coverage`` = covered / rays measured, ``inlier_frac`` = the share of observed points in
+the robot's rigid box that lie on the model, the residual, and, without ``joints``, something
+standing above the arm's mount, a detection is ``verified`` only if all hold.
+
+The uncertainty of the pose is the inverse of the registration's information matrix, scaled by
+the residual, inflated by ``cov_scale`` (neighbouring depth errors are correlated, so the raw
+matrix is overconfident; the scale is measured, docs/model-card.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from robocal.model.robot_model import RobotModel, voxel_first
+from scipy.spatial import cKDTree
+
+from robocal.geometry.transforms import make_T, rot_z, yaw_of
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    model_voxel_m: float = 0.025  # model samples used by the fine registration, verification
+    coarse_voxel_m: float = 0.05  # sparser samples for the starts: 1/4 of the work
+    max_observed: int = 6000  # observed points near the detection kept for the registration
+    crop_margin_m: float = 0.35  # how far around the detected box to take observed points
+    zbuffer_rad: float = 0.006  # visibility bins (about 1.7 long-throw pixels)
+    zbuffer_depth_m: float = 0.04  # a model point within this of the nearest one is visible
+    coarse_iters: int = 6
+    fine_iters: int = 8
+    coarse_corr_m: tuple[float, float] = (0.20, 0.06)  # max correspondence, first to last
+    fine_corr_m: tuple[float, float] = (0.05, 0.02)
+    extra_starts_below: float = 0.45  # coverage under which more yaw starts are tried
+    # verification
+    ray_rad: float = 0.006  # a measured point within this angle is on the model point's ray
+    on_surface_m: float = 0.03  # |range difference| that counts as "on the surface"
+    through_m: float = 0.10  # measured this much beyond the surface: seen through it
+    min_coverage: float = 0.45
+    min_inlier_frac: float = 0.60
+    max_rmse_m: float = 0.025
+    max_seen_through: float = 0.15
+    min_visible: int = 80  # model points the camera can see: fewer, nothing to verify on
+    min_arm_points: int = 15  # observed points above the mount when the arm's pose is unknown
+    cov_scale: float = 25.0  # inflation of the information-matrix covariance (measured)
+
+
+@dataclass
+class PoseFit:
+    """A refined base pose, its uncertainty, and how well the robot's model explains the depth."""
+
+    T_upright_base: np.ndarray  # (4,4)
+    cov: np.ndarray  # (4,4) over (x, y, z, yaw): metres, radians
+    rmse_m: float
+    inlier_frac: float
+    coverage: float
+    seen_through: float
+    visible: int  # model points visible from the camera
+    arm_points: int | None  # observed points where the arm must stand (None: joints known)
+    verified: bool
+    starts: int = 0
+    flipped: bool = False  # the winning start was the detector's heading turned round
+    reasons: list[str] = field(default_factory=list)  # why verification failed
+
+    @property
+    def fit_dict(self) -> dict[str, float]:
+        return {"rmse_m": self.rmse_m, "inlier_frac": self.inlier_frac,
+                "coverage": self.coverage}
+
+
+def _pose(x: float, y: float, z: float, yaw: float) -> np.ndarray:
+    return make_T(rot_z(yaw), (x, y, z))
+
+
+class PoseFitter:
+    """The robot's model and the fit settings; ``fit`` is thread-safe (no state per call)."""
+
+    def __init__(self, model: RobotModel, cfg: FitConfig | None = None,
+                 box_min: tuple[float, float, float] | None = None,
+                 box_max: tuple[float, float, float] | None = None) -> None:
+        self.model = model
+        self.cfg = cfg or FitConfig()
+        P, N, _ = model.surface(None)  # rigid links: present in every pose of the arm
+        keep = voxel_first(P, self.cfg.model_voxel_m)
+        self._rigid = (P[keep].astype(np.float64), N[keep].astype(np.float64))
+        keep = voxel_first(P, self.cfg.coarse_voxel_m)
+        self._rigid_coarse = (P[keep].astype(np.float64), N[keep].astype(np.float64))
+        # The rigid part's box (the Husky), for inlier_frac: the arm's reach is left out when
+        # its pose is unknown, since arm points there would count against a correct fit.
+        self.rigid_min = P.min(axis=0) - 0.03
+        self.rigid_max = P.max(axis=0) + 0.03
+        Pa, _, _ = model.surface(None, include_moving=True)
+        self.box_min = np.asarray(box_min if box_min is not None else Pa.min(axis=0))
+        self.box_max = np.asarray(box_max if box_max is not None else Pa.max(axis=0))
+        # Where the arm must stand whatever its joints: the links right above its mount (the
+        # shoulder, which turns about the vertical only), as a vertical cylinder.
+        self.arm_region = self._arm_region()
+
+    # -- the model in a pose ---------------------------------------------------------------------
+    def _model(self, joints: dict[str, float] | None
+               ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """(fine, coarse) model samples (points, normals) in the base frame."""
+        if joints is None:
+            return self._rigid, self._rigid_coarse
+        P, N, _ = self.model.surface(joints)
+        out = []
+        for voxel in (self.cfg.model_voxel_m, self.cfg.coarse_voxel_m):
+            keep = voxel_first(P, voxel)
+            out.append((P[keep].astype(np.float64), N[keep].astype(np.float64)))
+        return out[0], out[1]
+
+    def _arm_region(self) -> tuple[np.ndarray, float, float, float] | None:
+        """(xy centre, radius, z low, z high) in the base frame, or None without an arm."""
+        poses, moving = self.model.link_poses(None)
+        first_moving = [j for j in self.model.joints
+                        if moving[j.child] and not moving[j.parent]]
+        if not first_moving:
+            return None
+        j = first_moving[0]
+        T_joint = poses[j.parent] @ j.T_parent_joint  # the first movable joint, in the base
+        # The shoulder: from the first joint up to the second joint's height (link 1 of the
+        # iiwa, 0.2 m), within 0.12 m of the axis.
+        centre = T_joint[:2, 3]
+        z0 = float(T_joint[2, 3])
+        return centre, 0.12, z0 + 0.03, z0 + 0.30
+
+    # -- the fit -------------------------------------------------------------------------------
+    def fit(self, cloud: np.ndarray, T_upright_base0: np.ndarray,
+            joints: dict[str, float] | None = None) -> PoseFit:
+        """Refine ``T_upright_base0`` on ``cloud`` ((N,3) upright, camera at the origin)."""
+        cfg = self.cfg
+        cloud = np.asarray(cloud, dtype=np.float64).reshape(-1, 3)
+        cloud = cloud[np.isfinite(cloud).all(axis=1)]
+        (P, N), (Pc, Nc) = self._model(joints)
+        x0, y0, z0 = T_upright_base0[:3, 3]
+        yaw0 = yaw_of(T_upright_base0[:3, :3])
+        near = self._crop(cloud, T_upright_base0)
+        if len(near) < 10 or len(P) == 0:
+            return self._fail(T_upright_base0, "no points near the detection")
+        tree = cKDTree(near)
+        starts = [yaw0, yaw0 + np.pi]
+        results = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]), cfg.coarse_iters,
+                             cfg.coarse_corr_m) for y in starts]
+        best = max(range(len(results)), key=lambda i: results[i][1])
+        if results[best][1] < cfg.extra_starts_below:
+            # Weak: try the headings between (a detector can be off by tens of degrees).
+            for dy in (np.pi / 2, -np.pi / 2, np.pi / 4, -np.pi / 4, 3 * np.pi / 4,
+                       -3 * np.pi / 4):
+                starts.append(yaw0 + dy)
+                results.append(self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, yaw0 + dy]),
+                                         cfg.coarse_iters, cfg.coarse_corr_m))
+            best = max(range(len(results)), key=lambda i: results[i][1])
+        # The arm's shoulder tells front from back where the Husky alone does not.
+        if joints is None and self.arm_region is not None and len(results) >= 2:
+            a = [self._arm_count(near, _pose(*r[0])) for r in results[:2]]
+            s = [r[1] for r in results[:2]]
+            if best in (0, 1) and abs(s[0] - s[1]) < 0.1 and a[1 - best] > 2 * max(a[best], 1):
+                best = 1 - best
+        params, _, _ = results[best]
+        params, _, H = self._icp(tree, near, P, N, params, cfg.fine_iters, cfg.fine_corr_m)
+        T = _pose(*params)
+        fit = self._verify(cloud, near, tree, P, N, T, joints, H)
+        fit.starts = len(starts)
+        fit.flipped = best == 1
+        return fit
+
+    def _crop(self, cloud: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """Observed points within the box (grown by the margin) round the detection, any yaw."""
+        cfg = self.cfg
+        c_base = (self.box_min + self.box_max) / 2
+        c = T[:3, :3] @ c_base + T[:3, 3]
+        half = np.linalg.norm((self.box_max - self.box_min)[:2]) / 2 + cfg.crop_margin_m
+        d = cloud[:, :2] - c[:2]
+        zb = T[2, 3]
+        m = ((d * d).sum(axis=1) < half * half) & (cloud[:, 2] > zb + self.box_min[2] - 0.2) \
+            & (cloud[:, 2] < zb + self.box_max[2] + 0.3)
+        near = cloud[m]
+        if len(near) > cfg.max_observed:
+            near = near[np.random.default_rng(0).choice(len(near), cfg.max_observed,
+                                                        replace=False)]
+        return near
+
+    def _visible(self, Pw: np.ndarray) -> np.ndarray:
+        """(M,) bool: model points (upright) not hidden by the model itself from the camera."""
+        cfg = self.cfg
+        r = np.linalg.norm(Pw, axis=1)
+        az = np.arctan2(Pw[:, 1], Pw[:, 0])
+        el = np.arcsin(np.clip(Pw[:, 2] / np.maximum(r, 1e-9), -1, 1))
+        # Bins of equal angle, each wider than the model's sample spacing seen from here: a
+        # finer bin would hold a back face's sample alone where the front face's fell beside.
+        size = max(cfg.zbuffer_rad, 2.0 * cfg.model_voxel_m / max(float(r.min()), 0.3))
+        key = (np.floor(az / size).astype(np.int64) << 32) \
+            + np.floor(el / size).astype(np.int64)
+        _, inv = np.unique(key, return_inverse=True)
+        nearest = np.full(inv.max() + 1, np.inf)
+        np.minimum.at(nearest, inv, r)
+        return r <= nearest[inv] + cfg.zbuffer_depth_m
+
+    def _icp(self, tree: cKDTree, near: np.ndarray, P: np.ndarray, N: np.ndarray,
+             params: np.ndarray, iters: int, corr: tuple[float, float]
+             ) -> tuple[np.ndarray, float, np.ndarray]:
+        """4-DoF robust point-to-plane ICP -> (x, y, z, yaw), score, information (4,4)."""
+        params = params.astype(np.float64).copy()
+        H = np.zeros((4, 4))
+        score = 0.0
+        for it in range(iters):
+            d_max = corr[0] + (corr[1] - corr[0]) * it / max(iters - 1, 1)
+            R = rot_z(params[3])
+            Pw = P @ R.T + params[:3]
+            Nw = N @ R.T
+            if it % 3 == 0:
+                vis = self._visible(Pw)
+            q, n = Pw[vis], Nw[vis]
+            dist, idx = tree.query(q, distance_upper_bound=d_max)
+            ok = np.isfinite(dist)
+            if ok.sum() < 6:
+                break
+            q, n, o = q[ok], n[ok], near[idx[ok]]
+            r = np.einsum("ij,ij->i", n, o - q)  # signed distance along the model's normal
+            sigma = d_max / 3
+            w = 1.0 / (1.0 + (r / sigma) ** 2) ** 2  # Geman-McClure
+            c = q.mean(axis=0)
+            lever = q - c
+            J = np.column_stack([n, n[:, 0] * -lever[:, 1] + n[:, 1] * lever[:, 0]])
+            H = (J * w[:, None]).T @ J
+            g = (J * w[:, None]).T @ r
+            try:
+                delta = np.linalg.solve(H + 1e-6 * np.eye(4), g)
+            except np.linalg.LinAlgError:
+                break
+            delta[3] = np.clip(delta[3], -0.3, 0.3)
+            # Apply the increment about the visible surface's centroid c.
+            Rd = rot_z(delta[3])
+            t = Rd @ (params[:3] - c) + c + delta[:3]
+            params = np.array([t[0], t[1], t[2], params[3] + delta[3]])
+            score = float(np.sum(np.abs(r) < 0.03)) / max(int(vis.sum()), 1)
+            if np.abs(delta[:3]).max() < 1e-4 and abs(delta[3]) < 1e-4:
+                break
+        return params, score, H
+
+    def _arm_count(self, cloud: np.ndarray, T: np.ndarray) -> int:
+        if self.arm_region is None:
+            return 0
+        centre, radius, z_lo, z_hi = self.arm_region
+        Tinv_R = T[:3, :3].T
+        local = (cloud - T[:3, 3]) @ Tinv_R.T
+        d = local[:, :2] - centre
+        m = ((d * d).sum(axis=1) < radius * radius) & (local[:, 2] > z_lo) & (local[:, 2] < z_hi)
+        return int(m.sum())
+
+    def _verify(self, cloud: np.ndarray, near: np.ndarray, tree: cKDTree, P: np.ndarray,
+                N: np.ndarray, T: np.ndarray, joints: dict[str, float] | None,
+                H: np.ndarray) -> PoseFit:
+        cfg = self.cfg
+        Pw = P @ T[:3, :3].T + T[:3, 3]
+        vis = self._visible(Pw)
+        q = Pw[vis]
+        reasons: list[str] = []
+        # Along the camera's rays: on, in front of, or behind each visible model point. The
+        # measurements are z-buffered on a grid of ray directions (gnomonic, about the model's
+        # mean direction): each cell keeps its nearest return, as the sensor's pixel would.
+        covered = through = measured = 0
+        if len(q):
+            rq = np.linalg.norm(q, axis=1)
+            dq = q / rq[:, None]
+            axis = dq.mean(axis=0)
+            axis /= np.linalg.norm(axis)
+            e1 = np.cross(axis, [0.0, 0.0, 1.0])
+            e1 /= max(np.linalg.norm(e1), 1e-9)
+            e2 = np.cross(axis, e1)
+            B = np.stack([e1, e2, axis], axis=1)  # upright -> (e1, e2, axis) coordinates
+            gq = dq @ B
+            gq = gq[:, :2] / gq[:, 2:3]
+            lo_g = gq.min(axis=0) - 2 * cfg.ray_rad
+            hi_g = gq.max(axis=0) + 2 * cfg.ray_rad
+            gc = cloud @ B
+            front = gc[:, 2] > 1e-6
+            gc, cl = gc[front], cloud[front]
+            uv = gc[:, :2] / gc[:, 2:3]
+            win = (uv >= lo_g).all(axis=1) & (uv <= hi_g).all(axis=1)
+            shape = np.ceil((hi_g - lo_g) / cfg.ray_rad).astype(np.int64) + 1
+            grid = np.full(int(shape[0] * shape[1]), np.inf)
+            cell = np.floor((uv[win] - lo_g) / cfg.ray_rad).astype(np.int64)
+            np.minimum.at(grid, cell[:, 0] * shape[1] + cell[:, 1],
+                          np.linalg.norm(cl[win], axis=1))
+            qc = np.floor((gq - lo_g) / cfg.ray_rad).astype(np.int64)
+            seen = grid[qc[:, 0] * shape[1] + qc[:, 1]]
+            hit = np.isfinite(seen)
+            diff = seen[hit] - rq[hit]  # measured minus model range
+            measured = int(hit.sum())
+            covered = int(np.sum(np.abs(diff) < cfg.on_surface_m))
+            through = int(np.sum(diff > cfg.through_m))
+        coverage = covered / max(measured, 1)
+        seen_through = through / max(measured, 1)
+        # Observed points in the rigid part's box (above the floor) that lie on the model.
+        local = (near - T[:3, 3]) @ T[:3, :3]
+        lo = self.rigid_min.copy()
+        lo[2] = max(lo[2], 0.04)  # the floor under the robot is not the robot
+        if joints is not None:
+            lo, hi = np.minimum(lo, self.box_min), np.maximum(self.rigid_max, self.box_max)
+            lo[2] = 0.04
+        else:
+            hi = self.rigid_max
+        inbox = (local >= lo).all(axis=1) & (local <= hi).all(axis=1)
+        if inbox.sum() > 0:
+            model_tree = cKDTree(Pw)
+            d_in, _ = model_tree.query(near[inbox], distance_upper_bound=cfg.on_surface_m)
+            on = np.isfinite(d_in)
+            inlier_frac = float(on.mean())
+            rmse = float(np.sqrt(np.mean(d_in[on] ** 2))) if on.any() else float("inf")
+        else:
+            inlier_frac, rmse = 0.0, float("inf")
+        arm = None
+        if joints is None and self.arm_region is not None:
+            arm = self._arm_count(near, T)
+        n_vis = int(vis.sum())
+        if n_vis < cfg.min_visible or measured < cfg.min_visible:
+            reasons.append(f"too little of the robot in view ({measured} rays)")
+        if coverage < cfg.min_coverage:
+            reasons.append(f"coverage {coverage:.2f} < {cfg.min_coverage}")
+        if inlier_frac < cfg.min_inlier_frac:
+            reasons.append(f"inlier_frac {inlier_frac:.2f} < {cfg.min_inlier_frac}")
+        if rmse > cfg.max_rmse_m:
+            reasons.append(f"rmse {rmse:.3f} > {cfg.max_rmse_m}")
+        if seen_through > cfg.max_seen_through:
+            reasons.append(f"seen through {seen_through:.2f} > {cfg.max_seen_through}")
+        if arm is not None and arm < cfg.min_arm_points:
+            reasons.append(f"nothing above the arm's mount ({arm} points)")
+        # Covariance: residual variance over the information, inflated for correlated errors.
+        sigma2 = max(rmse if np.isfinite(rmse) else cfg.max_rmse_m, 0.003) ** 2
+        try:
+            cov = np.linalg.inv(H / sigma2 + 1e-9 * np.eye(4)) * cfg.cov_scale
+        except np.linalg.LinAlgError:
+            cov = np.diag([1.0, 1.0, 1.0, 1.0])
+        return PoseFit(T_upright_base=T, cov=cov, rmse_m=rmse if np.isfinite(rmse) else 1.0,
+                       inlier_frac=inlier_frac, coverage=coverage, seen_through=seen_through,
+                       visible=n_vis, arm_points=arm, verified=not reasons, reasons=reasons)
+
+    def _fail(self, T: np.ndarray, why: str) -> PoseFit:
+        return PoseFit(T_upright_base=T, cov=np.eye(4), rmse_m=1.0, inlier_frac=0.0,
+                       coverage=0.0, seen_through=0.0, visible=0, arm_points=None,
+                       verified=False, reasons=[why])
+
