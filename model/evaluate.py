@@ -95,6 +95,7 @@ class Metrics:
     pos_err_median_m: float  # base position, over top-1 detections within IoU 0.25 (any heading)
     pos_err_p90_m: float
     yaw_err_median_deg: float  # over the same detections, full circle
+    yaw_err_p90_deg: float
     flip_rate: float  # of those detections, the share more than 90 degrees off
     size_err_mean_m: list[float] = field(default_factory=list)  # |l|, |w|, |h| errors
     fp_rate_empty: float = 0.0  # empty frames with a detection of score >= 0.5
@@ -180,6 +181,7 @@ def compute_metrics(results: list[FrameResult], center_base: np.ndarray) -> Metr
         pos_err_median_m=float(np.median(pos)) if pos else nan,
         pos_err_p90_m=float(np.percentile(pos, 90)) if pos else nan,
         yaw_err_median_deg=float(np.median(yaw)) if yaw else nan,
+        yaw_err_p90_deg=float(np.percentile(yaw, 90)) if yaw else nan,
         flip_rate=float(np.mean(np.array(yaw) > FLIP_DEG)) if yaw else nan,
         size_err_mean_m=np.mean(size, axis=0).tolist() if size else [nan] * 3,
         fp_rate_empty=fp_empty / empty if empty else nan, fp_empty_frames=fp_empty,
@@ -228,3 +230,98 @@ def write_json(metrics: Metrics, path: str | Path, **context) -> None:
 
     doc = {k: finite(v) for k, v in {**context, **asdict(metrics)}.items()}
     write_atomic(Path(path), json.dumps(doc, indent=2, allow_nan=False).encode())
+
+
+@dataclass
+class FitEvaluation:
+    """The detector alone and after refinement + verification, on the same frames."""
+
+    detector: Metrics
+    verified: Metrics  # verified detections only, at their refined poses
+    fit_ms_median: float
+    fit_ms_p90: float
+    fp_verified_frames: int  # empty frames with any verified detection
+    robot_frames_verified: int  # robot frames whose best verified detection matches (IoU 0.25)
+    joints: bool  # whether the arm's joint positions were given to the fit
+
+    def table(self) -> str:
+        d, v = self.detector, self.verified
+
+        def f(x: float, spec: str, scale: float = 1.0) -> str:
+            return "n/a" if not np.isfinite(x) else f"{scale * x:{spec}}"
+
+        rows = [
+            ("AP@0.25", f(d.ap25, ".3f"), f(v.ap25, ".3f")),
+            ("AP@0.5", f(d.ap50, ".3f"), f(v.ap50, ".3f")),
+            ("top-1 recall @0.25", f(d.top1_recall, ".3f"), f(v.top1_recall, ".3f")),
+            ("base position median / p90",
+             f"{f(d.pos_err_median_m, '.1f', 100)} / {f(d.pos_err_p90_m, '.1f', 100)} cm",
+             f"{f(v.pos_err_median_m, '.1f', 100)} / {f(v.pos_err_p90_m, '.1f', 100)} cm"),
+            ("yaw median / p90", f"{f(d.yaw_err_median_deg, '.2f')} / "
+             f"{f(d.yaw_err_p90_deg, '.2f')} deg",
+             f"{f(v.yaw_err_median_deg, '.2f')} / {f(v.yaw_err_p90_deg, '.2f')} deg"),
+            ("heading flips", f"{f(d.flip_rate, '.2f', 100)} %", f"{f(v.flip_rate, '.2f', 100)} %"),
+            ("false positives on empty frames",
+             f"{f(d.fp_rate_empty, '.2f', 100)} % ({d.fp_empty_frames} of {d.empty_frames}, "
+             "score >= 0.5)",
+             f"{f(self.fp_verified_frames / max(d.empty_frames, 1), '.2f', 100)} % "
+             f"({self.fp_verified_frames} of {d.empty_frames}, verified)"),
+            ("refine + verify per frame median / p90", "",
+             f"{f(self.fit_ms_median, '.1f')} / {f(self.fit_ms_p90, '.1f')} ms"),
+        ]
+        head = f"| metric | detector | after refinement + verification (joints {'sent' if self.joints else 'not sent'}) |\n| --- | --- | --- |"  # noqa: E501
+        return head + "\n" + "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)
+
+
+def evaluate_fit(data: str | Path, checkpoint: str | Path | None = None, device: str = "auto",
+                 min_points: int = 100, limit: int | None = None, progress=None,
+                 joints: bool = False, top_k: int = 3) -> FitEvaluation:
+    """Detector, then PoseFitter (model/refine.py) on its ``top_k`` detections of each frame.
+
+    ``joints``: give the fit the arm's joint positions the frame was rendered with (a label's
+    ``extra["joints"]``, what a client sends as ``joints``); otherwise the arm is unknown.
+    """
+    from robocal.model.detector import Detector
+    from robocal.model.refine import PoseFitter
+    from robocal.model.robot_model import load_robot_model
+
+    from robocal.geometry.boxes import box_from_T
+
+    det = Detector.load(checkpoint, device=device)
+    prof = det.profile
+    fitter = PoseFitter(load_robot_model(prof), box_min=prof.box_min, box_max=prof.box_max)
+    ds = Dataset(data)
+    raw, ver, fit_ms = [], [], []
+    fp_verified = 0
+    ids = ds.ids[:limit] if limit else ds.ids
+    for fid in ids:
+        label = ds.label(fid)
+        if label is None or not label.usable:
+            continue
+        sample = ds.sample(fid, label=label)
+        dets = det.detect(sample.points)
+        hard = np.array([points_in_box(sample.points, b).sum() < min_points
+                         for b in sample.boxes], dtype=bool)
+        q = label.extra.get("joints") if joints else None
+        t0 = time.perf_counter()
+        fits = [fitter.fit(sample.points, d.T_upright_base, q) for d in dets[:top_k]]
+        fit_ms.append(1000 * (time.perf_counter() - t0))
+        vboxes = [box_from_T(f.T_upright_base, prof.box_center_base, d.box[3:6])
+                  for d, f in zip(dets, fits, strict=False) if f.verified]
+        vscores = [d.score for d, f in zip(dets, fits, strict=False) if f.verified]
+        if len(sample.boxes) == 0 and vboxes:
+            fp_verified += 1
+        raw.append(FrameResult(boxes=np.array([d.box for d in dets]).reshape(-1, 7),
+                               scores=np.array([d.score for d in dets]), gt=sample.boxes,
+                               gt_hard=hard))
+        ver.append(FrameResult(boxes=np.array(vboxes).reshape(-1, 7), scores=np.array(vscores),
+                               gt=sample.boxes, gt_hard=hard))
+        if progress:
+            progress(1)
+    vm = compute_metrics(ver, prof.box_center_base)
+    return FitEvaluation(detector=compute_metrics(raw, prof.box_center_base), verified=vm,
+                         fit_ms_median=float(np.median(fit_ms)) if fit_ms else float("nan"),
+                         fit_ms_p90=float(np.percentile(fit_ms, 90)) if fit_ms else float("nan"),
+                         fp_verified_frames=fp_verified,
+                         robot_frames_verified=int(round(vm.top1_recall * vm.robot_frames))
+                         if np.isfinite(vm.top1_recall) else 0, joints=joints)

@@ -20,7 +20,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +84,10 @@ class SynthConfig:
     # Husky alone or another robot. 0 (the default) draws nothing, so sets rendered
     # without it are unchanged.
     p_decoy: float = 0.0
+    # The arm: "transport" holds the profile's pose; "random" moves it, each sequence from one
+    # pose drawn within the URDF's joint limits to another, as a working arm does. The labels
+    # stay the base's box (ROBOT.md); every frame records the joint positions it rendered.
+    arm: str = "transport"
     oversample: float = 1.3  # render focal length relative to the sensor's
     # Localisation noise on the reported T_map_base (AMCL-like), per frame.
     loc_sigma_m: float = 0.02
@@ -134,6 +138,16 @@ def _quat(R: np.ndarray) -> list[float]:
     return Rotation.from_matrix(R).as_quat().tolist()
 
 
+@dataclass(frozen=True)
+class ArmJoint:
+    body: int
+    index: int  # pybullet's joint index in the body
+    name: str  # the URDF's joint name (PROTOCOL.md ``joints`` keys)
+    lower: float
+    upper: float
+    default: float  # the profile's pose
+
+
 class Scene:
     """One pybullet world in DIRECT mode: a room, its objects, the robot, a camera."""
 
@@ -149,6 +163,7 @@ class Scene:
         self.bodies: list[int] = []
         # (body id, T_base_root, T_root_com) per part of the robot
         self.robot_parts: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.robot_joints: list[ArmJoint] = []  # the robot's revolute/prismatic joints
         self._render_setup()
 
     # -- camera model -------------------------------------------------------------------------
@@ -184,7 +199,7 @@ class Scene:
     # -- building -------------------------------------------------------------------------------
     def reset(self) -> None:
         self.p.resetSimulation(physicsClientId=self.cid)
-        self.bodies, self.robot_parts = [], []
+        self.bodies, self.robot_parts, self.robot_joints = [], [], []
         self.floor = self._load("plane.urdf")
 
     def _load(self, urdf: str, scale: float = 1.0) -> int:
@@ -265,8 +280,32 @@ class Scene:
                                  f"{len(movable)} movable joints")
             for j, a in zip(movable, part.joints, strict=False):
                 self.p.resetJointState(body, j, a, physicsClientId=self.cid)
+            for k, j in enumerate(movable):
+                info = self.p.getJointInfo(body, j, physicsClientId=self.cid)
+                default = part.joints[k] if k < len(part.joints) else 0.0
+                self.robot_joints.append(ArmJoint(body, j, info[1].decode(), float(info[8]),
+                                                  float(info[9]), float(default)))
             T_base_root = make_T(rpy_to_R(*part.rpy), part.xyz)
             self.robot_parts.append((body, T_base_root, self._com_offset(body)))
+
+    def set_joints(self, joints: dict[str, float]) -> None:
+        for j in self.robot_joints:
+            if j.name in joints:
+                self.p.resetJointState(j.body, j.index, joints[j.name], physicsClientId=self.cid)
+
+    def arm_path(self, rng: np.random.Generator, n_frames: int) -> list[dict[str, float]]:
+        """Joint positions per frame: the profile's pose held, or (``arm="random"``) a move
+        between two poses drawn within 90 % of the limits, eased in and out."""
+        movable = [j for j in self.robot_joints if j.upper > j.lower]
+        if self.cfg.arm != "random":
+            return [{j.name: j.default for j in movable}] * n_frames
+        a, b = ({j.name: float(rng.uniform(j.lower, j.upper) * 0.9
+                               + 0.05 * (j.lower + j.upper)) for j in movable} for _ in range(2))
+        out = []
+        for k in range(n_frames):
+            s = 0.5 - 0.5 * np.cos(np.pi * k / max(n_frames - 1, 1))
+            out.append({n: (1 - s) * a[n] + s * b[n] for n in a})
+        return out
 
     def set_robot_pose(self, T_map_base: np.ndarray) -> None:
         for body, T_base_root, T_root_com in self.robot_parts:
@@ -516,12 +555,15 @@ def render_sequence(
     rng = np.random.default_rng([seed, seq_index])
     plan = plan_sequence(rng, cfg, profile, sensor.rate_hz, n_frames)
     counts = build_room(scene, plan, rng, cfg)
+    # Its own stream, so that sets rendered with the arm held are unchanged by this option.
+    arm = scene.arm_path(np.random.default_rng([seed, seq_index, 1]), n_frames)
     T_world_map = inv_T(plan.T_map_world)
     sequence = f"s{seed}-{seq_index:05d}"
     for k in range(n_frames):
         T_map_base = plan.robot_poses[k]
         if plan.robot_present:
             scene.set_robot_pose(T_map_base)
+            scene.set_joints(arm[k])
         dist, ids = scene.render(plan.camera_poses[k])
         depth = tof_artefacts(dist, sensor, cfg, rng)
         robot_mask = np.isin(ids, list(scene.robot_ids)) if plan.robot_present else \
@@ -540,6 +582,8 @@ def render_sequence(
         truth = {"T_map_world": plan.T_map_world.reshape(16).tolist(),
                  "T_map_base": T_map_base.reshape(16).tolist()}
         extra = {"visible_points": visible, "truth": truth, "scene": counts, **plan.extra}
+        if plan.robot_present:
+            extra["joints"] = arm[k]
         if plan.robot_present and visible > 0:
             label = Label(LABELLED, [RobotLabel.from_pose(T_world_map @ T_map_base, profile)],
                           source="synthetic", extra=extra)
@@ -552,10 +596,26 @@ def render_sequence(
 _worker_scene: Scene | None = None
 
 
-def _worker_init(robot: str, sensor_preset: str, cfg_dict: dict) -> None:
+def make_sensor(preset: str, lut: str | Path | None = None, lens_jitter_deg: float = 0.0,
+                seed: int = 0) -> Sensor:
+    """The preset's sensor, its LUT replaced by a real one (``lut``: a (H,W,2) .npy) and/or
+    jittered: focal scale and principal point moved by about ``lens_jitter_deg`` degrees, as
+    one device's lens differs from another's (about 1 degree on HoloLens 2)."""
+    sens = Sensor.from_preset(preset)
+    table = sens.lut if lut is None else np.load(lut).astype(np.float32)
+    if lens_jitter_deg > 0:
+        rng = np.random.default_rng([seed, 2])
+        t = np.tan(np.radians(lens_jitter_deg))
+        scale = 1.0 + rng.normal(0, t / max(float(np.nanmax(np.abs(table[..., 0]))), 1e-3))
+        table = table * scale + rng.normal(0, t, size=2).astype(np.float32)
+    return replace(sens, lut=table.astype(np.float32))
+
+
+def _worker_init(robot: str, sensor_preset: str, cfg_dict: dict,
+                 lens: tuple[str | None, float, int] = (None, 0.0, 0)) -> None:
     global _worker_scene
     cfg = SynthConfig(**cfg_dict)
-    _worker_scene = Scene(load_profile(robot), Sensor.from_preset(sensor_preset), cfg)
+    _worker_scene = Scene(load_profile(robot), make_sensor(sensor_preset, *lens), cfg)
 
 
 def _worker_run(job: tuple[Path, int, int, int, int]) -> int:
@@ -570,7 +630,8 @@ def _worker_run(job: tuple[Path, int, int, int, int]) -> int:
 
 def generate(out: str | Path, frames: int, seed: int, robot: str = "husky_iiwa",
              sensor: str = "hl2_longthrow", workers: int = 1, cfg: SynthConfig | None = None,
-             progress: Callable[[int], None] | None = None) -> dict:
+             progress: Callable[[int], None] | None = None, lut: str | Path | None = None,
+             lens_jitter_deg: float = 0.0) -> dict:
     """Render ``frames`` frames into a new dataset at ``out``; returns a summary.
 
     The output depends only on (frames, seed, robot, sensor, cfg), never on ``workers``:
@@ -578,13 +639,14 @@ def generate(out: str | Path, frames: int, seed: int, robot: str = "husky_iiwa",
     """
     cfg = cfg or SynthConfig()
     profile = load_profile(robot)
-    sens = Sensor.from_preset(sensor)
+    lens = (str(lut) if lut is not None else None, float(lens_jitter_deg), seed)
+    sens = make_sensor(sensor, *lens)
     out = Path(out)
     if (out / "frames").exists() and any((out / "frames").iterdir()):
         raise FileExistsError(f"{out} already holds frames; choose a new directory")
     gen_meta = {"name": "robocal synth", "version": GENERATOR_VERSION, "seed": seed,
                 "frames": frames, "robot": profile.name, "sensor": sensor,
-                "config": asdict(cfg)}
+                "config": asdict(cfg), "lut": lens[0], "lens_jitter_deg": lens[1]}
     Dataset.create(out, sens, profile, world_up=(0.0, 1.0, 0.0), generator=gen_meta)
     per = cfg.frames_per_sequence
     jobs = [(out, s, seed, min(per, frames - s * per), s * per)
@@ -592,7 +654,7 @@ def generate(out: str | Path, frames: int, seed: int, robot: str = "husky_iiwa",
     t0 = time.perf_counter()
     done = 0
     if workers <= 1:
-        _worker_init(robot, sensor, asdict(cfg))
+        _worker_init(robot, sensor, asdict(cfg), lens)
         for job in jobs:
             done += _worker_run(job)
             if progress:
@@ -600,7 +662,7 @@ def generate(out: str | Path, frames: int, seed: int, robot: str = "husky_iiwa",
     else:
         ctx = mp.get_context("spawn")  # pybullet state must not be forked
         with ctx.Pool(workers, initializer=_worker_init,
-                      initargs=(robot, sensor, asdict(cfg))) as pool:
+                      initargs=(robot, sensor, asdict(cfg), lens)) as pool:
             for n in pool.imap_unordered(_worker_run, jobs):
                 done += n
                 if progress:
