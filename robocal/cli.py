@@ -76,7 +76,7 @@ class Commands(TyperGroup):
         except _click.ClickException as e:
             _fail(e.format_message())
             code = e.exit_code
-        except _click.Abort:
+        except typer.Abort:
             print("robocal: aborted", file=sys.stderr)
             code = 1
         except ModuleNotFoundError as e:

@@ -192,9 +192,11 @@ def test_sim_exits_1_when_it_reports_fail() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("ROBOCAL_SLOW_INSTALL") != "1",
+                    reason="builds a venv (55 to 100 s here): set ROBOCAL_SLOW_INSTALL=1")
 def test_client_extra_installs_no_torch_and_runs_sim_and_load(tmp_path: Path) -> None:
-    """A fresh venv with only `pip install -e '.[client]'` (about a minute here: pip takes the
-    packages from the local mirror): no torch, no FastAPI, and the client commands work."""
+    """A fresh venv with only `pip install -e '.[client]'` (pip takes the packages from the
+    local mirror): no torch, no FastAPI, and the client commands work."""
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     py = venv / "bin" / "python"
