@@ -1,10 +1,16 @@
 """docker/: what can be checked without a Docker engine. The command the images run exists,
-and their port, health check path, copied paths and settings match the server's."""
+and their port, health check path, copied paths and settings match the server's; they install
+the server extra only (no pybullet, no matplotlib), and keep numba's cache, filled at build
+time by docker/warm_numba.py, inside the image where the service user can write."""
 
 from __future__ import annotations
 
 import json
+import os
 import re
+import shlex
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -109,3 +115,94 @@ def test_compose() -> None:
         assert svc["stop_signal"] == "SIGTERM"
         grace = int(svc["stop_grace_period"].rstrip("s"))
         assert grace > Settings().drain_timeout_s
+
+
+# -- the server extra only, and numba's cache in the image ------------------------------------
+
+SERVICE_USER = "robocal"
+# Packages the server must not need: the simulated headset's and training's.
+NOT_SERVER = ("pybullet", "matplotlib")
+
+
+def _requirement_names(reqs: list[str]) -> set[str]:
+    return {re.split(r"[<>=!~\[; ]", r, maxsplit=1)[0].lower() for r in reqs}
+
+
+def test_server_extra() -> None:
+    """The server extra holds what `robocal serve` imports, and neither pybullet nor
+    matplotlib (they come with the client and train extras)."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    server = _requirement_names(project["optional-dependencies"]["server"])
+    assert {"torch", "fastapi", "uvicorn", "websockets"} <= server
+    assert not server & set(NOT_SERVER)
+    assert not _requirement_names(project["dependencies"]) & set(NOT_SERVER)
+
+
+def _env(ins: list[tuple[str, str]]) -> dict[str, str]:
+    out = {}
+    for k, v in ins:
+        if k == "ENV":
+            out.update(dict(pair.split("=", 1) for pair in shlex.split(v)))
+    return out
+
+
+@pytest.mark.parametrize("name", DOCKERFILES)
+def test_dockerfile_installs_server_extra_and_warms_numba(name: str) -> None:
+    ins = instructions(DOCKER / name)
+    runs = [v for k, v in ins if k == "RUN"]
+    installs = [r for r in runs if "pip install" in r and "torch==" not in r]
+    assert len(installs) == 1, installs
+    assert "pip install '.[server]'" in installs[0], installs[0]  # the server extra only
+    assert not re.search(r"pip install \.(\s|$)|\[(all|client|train|test)", installs[0])
+
+    # numba's cache: a folder inside the image (not /tmp, which a runtime may mount empty),
+    # owned by the service user (numba only uses a cache folder it can write to).
+    cache = _env(ins).get("NUMBA_CACHE_DIR")
+    assert cache and cache.startswith("/") and not cache.startswith("/tmp"), cache
+    assert re.search(rf'chown {SERVICE_USER} "?(\$NUMBA_CACHE_DIR|{re.escape(cache)})"?',
+                     installs[0]), installs[0]
+
+    # The warm-up runs after the install, as the service user, before the command.
+    order = [(k, v) for k, v in ins if k in ("RUN", "USER", "CMD")]
+    i_install = order.index(("RUN", installs[0]))
+    i_user = order.index(("USER", SERVICE_USER))
+    warm = [i for i, (k, v) in enumerate(order) if k == "RUN" and "docker/warm_numba.py" in v]
+    assert len(warm) == 1 and i_install < i_user < warm[0] < len(order) - 1, order
+    copied = {v.split()[0] for k, v in ins if k == "COPY"}
+    assert "docker/warm_numba.py" in copied
+
+
+def test_server_imports_without_client_and_training_packages() -> None:
+    """What the image runs imports with pybullet and matplotlib missing (the server extra)."""
+    blocked = "; ".join(f"sys.modules[{m!r}] = None" for m in (*NOT_SERVER, "pybullet_data"))
+    code = (f"import sys; {blocked}; import robocal.server.serve, robocal.server.warmup, "
+            "robocal.model.detector; from robocal.server.app import create_app; "
+            "from robocal.server.settings import Settings; create_app(Settings())")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_warm_numba_fills_the_cache_once(tmp_path: Path) -> None:
+    """docker/warm_numba.py compiles the point ops and the rvl codec into NUMBA_CACHE_DIR;
+    a second process (a container starting) loads them and compiles nothing."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    script = str(DOCKER / "warm_numba.py")
+    first = subprocess.run([sys.executable, script], env=env, capture_output=True, text=True,
+                           timeout=600)
+    assert first.returncode == 0, first.stderr[-2000:]
+    for module in ("pointops", "codecs"):
+        assert list(tmp_path.rglob(f"{module}.*.nbc")), module
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    second = subprocess.run([sys.executable, script], env=env, capture_output=True, text=True,
+                            timeout=600)
+    assert second.returncode == 0, second.stderr[-2000:]
+    after = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    assert after == before  # nothing recompiled, nothing rewritten
+
+
+def test_warm_numba_needs_a_cache_dir() -> None:
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    r = subprocess.run([sys.executable, str(DOCKER / "warm_numba.py")], env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "NUMBA_CACHE_DIR" in r.stderr

@@ -35,6 +35,10 @@ DTYPES: dict[str, np.dtype] = {
 }
 
 
+# numpy's limit on an array's dimensions (64 since numpy 2; 32 before): more is refused.
+MAX_NDIM = 32
+
+
 class CodecError(ValueError):
     """An array that cannot be decoded as described (the caller maps it to a protocol error)."""
 
@@ -127,6 +131,8 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 def _png_encode(a: np.ndarray) -> bytes:
     if a.ndim != 2 or a.dtype != np.uint16:
         raise CodecError("png carries 16-bit single-channel (uint16 H x W) images only")
+    if a.size == 0:  # PNG has no empty image (its header forbids a zero width or height)
+        raise CodecError(f"png cannot carry an empty {a.shape[0]} x {a.shape[1]} image")
     buf = io.BytesIO()
     png.Writer(a.shape[1], a.shape[0], greyscale=True, bitdepth=16).write(buf, a.tolist())
     return buf.getvalue()
@@ -414,10 +420,16 @@ def decode_array(dtype: str, shape: list[int] | tuple[int, ...], codec: str, dat
     shp = tuple(int(s) for s in shape)
     if any(s < 0 for s in shp):
         raise CodecError(f"negative size in shape {list(shp)}")
+    if len(shp) > MAX_NDIM:
+        raise CodecError(f"{len(shp)} dimensions, at most {MAX_NDIM}")
     dt = DTYPES[dtype]
     n = _expected_nbytes(dt, shp)
     if n > max_bytes:
         raise CodecError(f"array of {n} bytes exceeds the limit of {max_bytes}")
+    # A zero dimension makes any shape hold 0 bytes, but numpy still refuses one whose other
+    # dimensions multiply past its index range ([0, 2**31, 2**31]): bound those too.
+    if _expected_nbytes(dt, tuple(s for s in shp if s)) > max_bytes:
+        raise CodecError(f"shape {list(shp)} exceeds the limit of {max_bytes} bytes")
     if not isinstance(data, bytes | bytearray | memoryview):
         raise CodecError("array data must be bytes (base64 in JSON)")
     return c.decode(bytes(data), dt, shp)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError
 
 PROTOCOL_VERSION = 1
 
@@ -83,10 +83,11 @@ class Array(_Message):
 
 
 class Intrinsics(_Message):
-    fx: float = Field(gt=0)
-    fy: float = Field(gt=0)
-    cx: float
-    cy: float
+    # Finite: an infinite focal length or centre would turn every ray into NaN.
+    fx: FiniteFloat = Field(gt=0)
+    fy: FiniteFloat = Field(gt=0)
+    cx: FiniteFloat
+    cy: FiniteFloat
 
 
 class Sensor(_Message):
@@ -99,10 +100,12 @@ class Sensor(_Message):
     preset: Literal["hl2_longthrow", "hl2_ahat", "hl1_longthrow"] | None = None
     width: int | None = Field(None, ge=1)
     height: int | None = Field(None, ge=1)
-    depth_unit_m: float = Field(0.001, gt=0)
+    # Finite: an infinite max_m lets infinite depths (any value times an infinite or huge
+    # depth_unit_m) through as points, and NaN into the detector.
+    depth_unit_m: FiniteFloat = Field(0.001, gt=0)
     depth_kind: Literal["radial", "planar"] = "radial"
-    min_m: float = Field(0.4, gt=0)
-    max_m: float = Field(4.0, gt=0)
+    min_m: FiniteFloat = Field(0.4, gt=0)
+    max_m: FiniteFloat = Field(4.0, gt=0)
     lut: Array | None = Field(None, description="float32 H x W x 2: (x/z, y/z) per pixel")
     intrinsics: Intrinsics | None = None
 
@@ -166,7 +169,8 @@ class Hello(_Message):
 class Frame(_Message):
     type: Literal["frame"] = "frame"
     seq: int
-    t: float = Field(description="seconds, sensor clock")
+    # Finite: the result echoes t, and a JSON answer cannot carry NaN or infinity.
+    t: FiniteFloat = Field(description="seconds, sensor clock")
     depth: Array | None = Field(None, description="uint16 H x W, needs hello's sensor")
     points: Array | None = Field(None, description="float32 N x 3, camera frame")
     T_world_camera: Transform
@@ -191,7 +195,7 @@ class PredictRequest(_Message):
     model_config = ConfigDict(title="PredictRequest")
 
     seq: int = 0
-    t: float = 0.0
+    t: FiniteFloat = 0.0  # echoed in the result: JSON has no NaN or infinity
     depth: Array | None = None
     points: Array | None = None
     T_world_camera: Transform | None = None
