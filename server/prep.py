@@ -214,6 +214,13 @@ def decode_frame(checked: CheckedInput, limits: PrepLimits) -> UprightCloud:
     T_wu = T_world_upright(checked.T_world_camera, checked.world_up)
     T_upright_camera = inv_T(T_wu) @ checked.T_world_camera
     pts_u = transform_points(T_upright_camera, pts_camera).astype(np.float32, copy=False)
+    # Finite but huge float32 coordinates (~1e38) can overflow to inf in the rotation; like
+    # NaN pixels they are no measurement (a real cloud loses nothing here).
+    finite = np.isfinite(pts_u).all(axis=1)
+    if not finite.all():
+        pts_u = pts_u[finite]
+        if len(pts_u) == 0:
+            raise _bad_frame("empty cloud: no finite points", checked.msg.seq)
     return UprightCloud(seq=checked.msg.seq, t=checked.msg.t, points_upright=pts_u,
                         T_world_upright=T_wu, T_map_base=checked.T_map_base,
                         world_up=checked.world_up)
