@@ -25,11 +25,13 @@ class FrameRecord:
     # The answer (None while unanswered; a replaced frame is never answered).
     answered_at: float | None = None
     detections: int = 0
+    verified: int = 0  # detections the server verified against the robot's model
     score: float | None = None  # the best detection's
     det_err_m: float | None = None  # best detection's base position vs the truth, world frame
     T_world_base: np.ndarray | None = None  # the best detection's base pose
     frame_err: PoseError | None = None  # this frame's own T_map_world
     fused_err: PoseError | None = None  # the session's fused T_map_world after this frame
+    fused_status: str = "searching"  # PROTOCOL.md: searching, converging, locked
     T_fused: np.ndarray | None = None
     fused_frames: int = 0
     fused_inliers: int = 0
@@ -53,6 +55,7 @@ class FrameRecord:
         """Take in the frame's result; score it if the truth is known."""
         self.answered_at = received_at
         self.detections = len(result.detections)
+        self.verified = sum(d.verified for d in result.detections)
         self.server_ms = result.timing.total_ms
         self.dropped = result.dropped
         truth = self.truth
@@ -71,6 +74,8 @@ class FrameRecord:
             self.frame_err = calibration_error(T_from_list(cal.frame.T_map_world),
                                                truth.T_map_world, truth.robot_in_map)
         if cal.fused is not None:
+            self.fused_status = cal.fused.status
+        if cal.fused is not None and cal.fused.T_map_world is not None:  # absent: searching
             self.T_fused = T_from_list(cal.fused.T_map_world)
             self.fused_frames, self.fused_inliers = cal.fused.frames, cal.fused.inliers
             if truth is not None:

@@ -50,7 +50,7 @@ class FitConfig:
     fine_iters: int = 8
     coarse_corr_m: tuple[float, float] = (0.20, 0.06)  # max correspondence, first to last
     fine_corr_m: tuple[float, float] = (0.05, 0.02)
-    extra_starts_below: float = 0.45  # coverage under which more yaw starts are tried
+    starts: int = 8  # yaw starts: the detector's, its flip, then 45-degree steps between
     # verification
     ray_rad: float = 0.006  # a measured point within this angle is on the model point's ray
     on_surface_m: float = 0.03  # |range difference| that counts as "on the surface"
@@ -157,23 +157,19 @@ class PoseFitter:
         if len(near) < 10 or len(P) == 0:
             return self._fail(T_upright_base0, "no points near the detection")
         tree = cKDTree(near)
-        starts = [yaw0, yaw0 + np.pi]
+        # Starts: the detector's heading, its flip, and the headings between, 45 degrees
+        # apart: a detector off by tens of degrees, or backwards, starts outside the basin.
+        starts = [yaw0 + k * np.pi / 4 for k in (0, 4, 1, -1, 2, -2, 3, -3)]
+        if cfg.starts < len(starts):
+            starts = starts[: cfg.starts]
         results = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]), cfg.coarse_iters,
                              cfg.coarse_corr_m) for y in starts]
         best = max(range(len(results)), key=lambda i: results[i][1])
-        if results[best][1] < cfg.extra_starts_below:
-            # Weak: try the headings between (a detector can be off by tens of degrees).
-            for dy in (np.pi / 2, -np.pi / 2, np.pi / 4, -np.pi / 4, 3 * np.pi / 4,
-                       -3 * np.pi / 4):
-                starts.append(yaw0 + dy)
-                results.append(self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, yaw0 + dy]),
-                                         cfg.coarse_iters, cfg.coarse_corr_m))
-            best = max(range(len(results)), key=lambda i: results[i][1])
         # The arm's shoulder tells front from back where the Husky alone does not.
-        if joints is None and self.arm_region is not None and len(results) >= 2:
+        if joints is None and self.arm_region is not None and best in (0, 1):
             a = [self._arm_count(near, _pose(*r[0])) for r in results[:2]]
             s = [r[1] for r in results[:2]]
-            if best in (0, 1) and abs(s[0] - s[1]) < 0.1 and a[1 - best] > 2 * max(a[best], 1):
+            if abs(s[0] - s[1]) < 0.1 * max(s) and a[1 - best] > 2 * max(a[best], 1):
                 best = 1 - best
         params, _, _ = results[best]
         params, _, H = self._icp(tree, near, P, N, params, cfg.fine_iters, cfg.fine_corr_m)
@@ -252,7 +248,7 @@ class PoseFitter:
             Rd = rot_z(delta[3])
             t = Rd @ (params[:3] - c) + c + delta[:3]
             params = np.array([t[0], t[1], t[2], params[3] + delta[3]])
-            score = float(np.sum(np.abs(r) < 0.03)) / max(int(vis.sum()), 1)
+            score = float(np.sum(np.abs(r) < 0.03))  # surface points explained, not a share
             if np.abs(delta[:3]).max() < 1e-4 and abs(delta[3]) < 1e-4:
                 break
         return params, score, H

@@ -67,8 +67,8 @@ class FusedEstimate:
     T_map_world: np.ndarray  # (4,4); R @ world_up = +z exactly
     frames: int
     inliers: int
-    sigma_t_m: float  # RMS over inliers of |t_i - t|, t_i the frame's own 4-DoF translation
-    sigma_yaw_deg: float  # RMS over inliers of wrap(theta_i - theta)
+    sigma_t_m: float  # one sigma, at the robot's latest position, from the fit's information
+    sigma_yaw_deg: float  # one sigma of the yaw
     inlier_mask: np.ndarray  # (frames,) bool, oldest first
 
 
@@ -76,39 +76,52 @@ def _circular_mean(a: np.ndarray) -> float:
     return float(np.arctan2(np.sin(a).sum(), np.cos(a).sum()))
 
 
-def _refine(theta0: float, q: np.ndarray, m: np.ndarray, theta_i: np.ndarray
-            ) -> tuple[float, np.ndarray]:
-    """Least squares over (theta, t) on the given frames; Newton in theta, t eliminated.
+def _refine(theta0: float, q: np.ndarray, m: np.ndarray, theta_i: np.ndarray,
+            wp: np.ndarray | None = None, wy: np.ndarray | None = None
+            ) -> tuple[float, np.ndarray, float]:
+    """Weighted least squares over (theta, t) on the given frames; Newton in theta, t
+    eliminated. Returns theta, t and the curvature of the cost in theta (its information).
 
-    cost = sum |m_i - Rz q_i - t|^2 / s_p^2 + sum wrap(theta_i - theta)^2 / s_y^2. For fixed
-    theta the best t is mean(m) - Rz mean(q); what is left of the position term is
-    -2/s_p^2 (C cos theta + S sin theta) plus a constant (a 2D Procrustes in x, y).
+    cost = sum wp_i |m_i - Rz q_i - t|^2 + sum wy_i wrap(theta_i - theta)^2, the weights the
+    inverse variances of each frame's position and heading. For fixed theta the best t is
+    mean_w(m) - Rz mean_w(q); what is left of the position term is
+    -2 (C cos theta + S sin theta) plus a constant (a weighted 2D Procrustes in x, y).
     """
-    a = m[:, :2] - m[:, :2].mean(axis=0)
-    b = q[:, :2] - q[:, :2].mean(axis=0)
-    C = float(np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
-    S = float(np.sum(a[:, 1] * b[:, 0] - a[:, 0] * b[:, 1]))
-    wp, wy = 1.0 / SIGMA_POS_M**2, 1.0 / SIGMA_YAW_RAD**2
     n = len(theta_i)
+    wp = np.full(n, 1.0 / SIGMA_POS_M**2) if wp is None else wp
+    wy = np.full(n, 1.0 / SIGMA_YAW_RAD**2) if wy is None else wy
+    mq = (q * wp[:, None]).sum(axis=0) / wp.sum()
+    mm = (m * wp[:, None]).sum(axis=0) / wp.sum()
+    a = m[:, :2] - mm[:2]
+    b = q[:, :2] - mq[:2]
+    C = float(np.sum(wp * (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])))
+    S = float(np.sum(wp * (a[:, 1] * b[:, 0] - a[:, 0] * b[:, 1])))
     theta = theta0
+    hess = 2 * float(wy.sum())
     for _ in range(20):
         d = wrap_angle(theta_i - theta)
-        grad = 2 * wp * (C * np.sin(theta) - S * np.cos(theta)) - 2 * wy * float(np.sum(d))
-        hess = 2 * wp * (C * np.cos(theta) + S * np.sin(theta)) + 2 * wy * n
+        grad = 2 * (C * np.sin(theta) - S * np.cos(theta)) - 2 * float(np.sum(wy * d))
+        hess = 2 * (C * np.cos(theta) + S * np.sin(theta)) + 2 * float(wy.sum())
         if hess <= 0:  # far from the minimum (cannot happen from a consensus start): stop
             break
         step = grad / hess
         theta = float(wrap_angle(theta - step))
         if abs(step) < 1e-10:
             break
-    t = m.mean(axis=0) - rot_z(theta) @ q.mean(axis=0)
-    return theta, t
+    t = mm - rot_z(theta) @ mq
+    return theta, t, max(hess / 2, 1e-12)
 
 
 def fuse(T_map_base: Sequence[np.ndarray], T_world_base: Sequence[np.ndarray],
-         world_up: Sequence[float], yaw_tol_deg: float = 10.0, pos_tol_m: float = 0.3
+         world_up: Sequence[float], yaw_tol_deg: float = 10.0, pos_tol_m: float = 0.3,
+         sigma_pos_m: Sequence[float] | None = None, sigma_yaw_rad: Sequence[float] | None = None
          ) -> FusedEstimate | None:
-    """Fuse per-frame observations (oldest first) into one 4-DoF T_map_world; None if empty."""
+    """Fuse per-frame observations (oldest first) into one 4-DoF T_map_world; None if empty.
+
+    ``sigma_pos_m`` / ``sigma_yaw_rad``: each frame's one-sigma uncertainty of the robot's
+    position (per axis) and heading, detection and localisation together; frames are weighed
+    by their inverses. Without them every frame gets the fixed prior (SIGMA_POS_M, SIGMA_YAW_RAD).
+    """
     n = len(T_map_base)
     if n == 0:
         return None
@@ -124,6 +137,9 @@ def fuse(T_map_base: Sequence[np.ndarray], T_world_base: Sequence[np.ndarray],
     psi_m = np.arctan2(T_mb[:, 1, 0], T_mb[:, 0, 0])
     theta_i = wrap_angle(psi_m - psi_w)
     yaw_tol, pos_tol = np.radians(yaw_tol_deg), pos_tol_m
+    sp = np.full(n, SIGMA_POS_M) if sigma_pos_m is None else np.asarray(sigma_pos_m, float)
+    sy = np.full(n, SIGMA_YAW_RAD) if sigma_yaw_rad is None else np.asarray(sigma_yaw_rad, float)
+    wp_all, wy_all = 1.0 / sp**2, 1.0 / sy**2
 
     def inliers_of(theta: float, t: np.ndarray, among: np.ndarray) -> np.ndarray:
         pos_res = np.linalg.norm(m - (q @ rot_z(theta).T + t), axis=1)
@@ -148,53 +164,80 @@ def fuse(T_map_base: Sequence[np.ndarray], T_world_base: Sequence[np.ndarray],
     mask = best[2] if best is not None else np.eye(n, dtype=bool)[n - 1]
 
     # 3: refine, re-select, refine.
-    theta, t = _refine(_circular_mean(theta_i[mask]), q[mask], m[mask], theta_i[mask])
+    theta, t, info = _refine(_circular_mean(theta_i[mask]), q[mask], m[mask], theta_i[mask],
+                             wp_all[mask], wy_all[mask])
     reselected = inliers_of(theta, t, all_frames)
     if reselected.sum() >= mask.sum():
         mask = reselected
-        theta, t = _refine(theta, q[mask], m[mask], theta_i[mask])
+        theta, t, info = _refine(theta, q[mask], m[mask], theta_i[mask], wp_all[mask],
+                                 wy_all[mask])
 
     R_map_world = rot_z(theta) @ Rl
     T_map_world = make_T(R_map_world, t)
-    # Spreads of the inliers' own estimates about the fused one.
-    d_yaw = wrap_angle(theta_i[mask] - theta)
-    t_i = m[mask] - np.einsum("kij,kj->ki", np.stack([rot_z(a) for a in theta_i[mask]]),
-                              q[mask])
-    sigma_t = float(np.sqrt(np.mean(np.sum((t_i - t) ** 2, axis=1))))
-    sigma_yaw = float(np.degrees(np.sqrt(np.mean(d_yaw**2))))
+    # One-sigma uncertainty from the weighted fit's information, at the robot's latest
+    # position (where the overlay is drawn), not at the world origin: the weighted mean
+    # position's variance (3 axes) plus the yaw's, times the lever from the frames' centroid.
+    var_yaw = 1.0 / info
+    w = wp_all[mask]
+    q_mean = (q[mask] * w[:, None]).sum(axis=0) / w.sum()
+    lever = float(np.linalg.norm((q[-1] - q_mean)[:2]))
+    sigma_t = float(np.sqrt(3.0 / w.sum() + lever**2 * var_yaw))
+    sigma_yaw = float(np.degrees(np.sqrt(var_yaw)))
     return FusedEstimate(T_map_world=T_map_world, frames=n, inliers=int(mask.sum()),
                          sigma_t_m=sigma_t, sigma_yaw_deg=sigma_yaw, inlier_mask=mask)
 
 
 class SessionCalibration:
-    """A session's frames (a bounded window, newest kept) and its fused estimate."""
+    """A session's verified frames (a bounded window, newest kept), its fused estimate, and
+    the fused status (PROTOCOL.md): ``searching`` until ``search_min`` frames agree,
+    ``converging`` until ``lock_min`` do and the uncertainty at the robot is within the lock
+    thresholds, then ``locked``."""
 
     def __init__(self, world_up: Sequence[float], window: int = 300, yaw_tol_deg: float = 10.0,
-                 pos_tol_m: float = 0.3) -> None:
+                 pos_tol_m: float = 0.3, search_min: int = 3, lock_min: int = 10,
+                 lock_sigma_t_m: float = 0.01, lock_sigma_yaw_deg: float = 0.3) -> None:
         self.world_up = np.asarray(world_up, dtype=np.float64)
         self.yaw_tol_deg, self.pos_tol_m = yaw_tol_deg, pos_tol_m
+        self.search_min, self.lock_min = search_min, lock_min
+        self.lock_sigma_t_m, self.lock_sigma_yaw_deg = lock_sigma_t_m, lock_sigma_yaw_deg
         self._T_map_base: deque[np.ndarray] = deque(maxlen=window)
         self._T_world_base: deque[np.ndarray] = deque(maxlen=window)
+        self._sigma: deque[tuple[float, float]] = deque(maxlen=window)
         self._fused: FusedEstimate | None = None
 
     def __len__(self) -> int:
         return len(self._T_map_base)
 
-    def add(self, T_map_base: np.ndarray, T_world_base: np.ndarray) -> np.ndarray:
-        """Add a frame's observation; returns its own T_map_world."""
+    def add(self, T_map_base: np.ndarray, T_world_base: np.ndarray,
+            sigma_pos_m: float = SIGMA_POS_M, sigma_yaw_rad: float = SIGMA_YAW_RAD
+            ) -> np.ndarray:
+        """Add a verified frame's observation and its uncertainty; returns its T_map_world."""
         self._T_map_base.append(np.asarray(T_map_base, dtype=np.float64))
         self._T_world_base.append(np.asarray(T_world_base, dtype=np.float64))
+        self._sigma.append((float(sigma_pos_m), float(sigma_yaw_rad)))
         self._fused = None
         return frame_T_map_world(T_map_base, T_world_base)
 
     @property
     def fused(self) -> FusedEstimate | None:
         if self._fused is None and len(self):
+            sp, sy = zip(*self._sigma, strict=True)
             self._fused = fuse(list(self._T_map_base), list(self._T_world_base), self.world_up,
-                               self.yaw_tol_deg, self.pos_tol_m)
+                               self.yaw_tol_deg, self.pos_tol_m, sp, sy)
         return self._fused
+
+    @property
+    def status(self) -> str:
+        est = self.fused
+        if est is None or est.inliers < self.search_min:
+            return "searching"
+        if (est.inliers >= self.lock_min and est.sigma_t_m <= self.lock_sigma_t_m
+                and est.sigma_yaw_deg <= self.lock_sigma_yaw_deg):
+            return "locked"
+        return "converging"
 
     def reset(self) -> None:
         self._T_map_base.clear()
         self._T_world_base.clear()
+        self._sigma.clear()
         self._fused = None

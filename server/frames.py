@@ -76,13 +76,17 @@ class FramePath:
     def new_calibration(self, world_up: np.ndarray) -> SessionCalibration:
         s = self.settings
         return SessionCalibration(world_up, window=s.calibration_window,
-                                  yaw_tol_deg=s.inlier_yaw_deg, pos_tol_m=s.inlier_pos_m)
+                                  yaw_tol_deg=s.inlier_yaw_deg, pos_tol_m=s.inlier_pos_m,
+                                  search_min=s.search_min_frames, lock_min=s.lock_min_frames,
+                                  lock_sigma_t_m=s.lock_sigma_t_m,
+                                  lock_sigma_yaw_deg=s.lock_sigma_yaw_deg)
 
     def answer(self, ticket: Ticket, inference: Inference, cal: SessionCalibration,
                dropped: int) -> Result:
         """The Result of an answered frame; its latencies observed, its detections recorded."""
-        result = make_result(inference, ticket.t_received, cal,
-                             self.settings.calibration_min_score, dropped)
+        s = self.settings
+        result = make_result(inference, ticket.t_received, cal, s.calibration_min_score,
+                             dropped, s.loc_sigma_m, s.loc_sigma_yaw_deg)
         if ticket.record is not None:
             self.recorder.propose(ticket.record, result.detections)
         m = self.metrics

@@ -46,6 +46,7 @@ class UprightCloud:
     T_world_upright: np.ndarray  # (4,4)
     T_map_base: np.ndarray | None  # (4,4)
     world_up: np.ndarray  # (3,) unit
+    joints: dict[str, float] | None = None  # the frame's joint positions, if sent
 
 
 def _bad_frame(message: str, seq: int | None) -> ProtocolError:
@@ -130,6 +131,7 @@ class CheckedInput:
     world_up: np.ndarray  # (3,) unit
     T_world_camera: np.ndarray  # (4,4); the identity for a predict without one
     T_map_base: np.ndarray | None
+    joints: dict[str, float] | None = None
 
 
 def _check_array(a: Array, what: str, seq: int) -> None:
@@ -174,7 +176,13 @@ def check_frame(frame: FrameMessage | PredictRequest, sensor: Sensor | None,
         _check_array(p, "points", seq)
     return CheckedInput(msg=frame, sensor=sensor, world_up=world_up,
                         T_world_camera=np.eye(4) if T_world_camera is None else T_world_camera,
-                        T_map_base=T_map_base)
+                        T_map_base=T_map_base, joints=_check_joints(frame.joints, seq))
+
+
+def _check_joints(joints: dict[str, float] | None, seq: int) -> dict[str, float] | None:
+    if joints is not None and not all(np.isfinite(v) for v in joints.values()):
+        raise _bad_frame("joints: every position must be finite", seq)
+    return joints
 
 
 def check_request(req: PredictRequest, limits: PrepLimits) -> CheckedInput:
@@ -224,7 +232,7 @@ def decode_frame(checked: CheckedInput, limits: PrepLimits) -> UprightCloud:
             raise _bad_frame("empty cloud: no finite points", checked.msg.seq)
     return UprightCloud(seq=checked.msg.seq, t=checked.msg.t, points_upright=pts_u,
                         T_world_upright=T_wu, T_map_base=checked.T_map_base,
-                        world_up=checked.world_up)
+                        world_up=checked.world_up, joints=checked.joints)
 
 
 def predict_world_up(req: PredictRequest) -> np.ndarray:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -19,51 +20,100 @@ from robocal.server.worker import Inference
 
 from robocal.geometry.transforms import T_to_list
 from robocal.geometry.upright import detection_to_world
-from robocal.wire.protocol import Calibration, Detection, FrameCalibration, Fused, Result, Timing
+from robocal.wire.protocol import (
+    Calibration,
+    Detection,
+    Fit,
+    FrameCalibration,
+    Fused,
+    Result,
+    Timing,
+)
 
 
-def world_detections(cloud: UprightCloud, found: Sequence[Any]
-                     ) -> list[tuple[Detection, np.ndarray]]:
+UNKNOWN_SIGMA_T_M = 1e6  # sigma_t_m while searching with no verified frame
+UNKNOWN_SIGMA_YAW_DEG = 180.0
+
+
+@dataclass
+class WorldDetection:
+    msg: Detection  # what the client gets
+    T_world_base: np.ndarray  # (4,4), refined where the detection was fitted
+    sigma_pos_m: float  # one-sigma position uncertainty of the refined pose (per axis)
+    sigma_yaw_rad: float
+
+
+def world_detections(cloud: UprightCloud, found: Sequence[Any], fits: Sequence[Any] = ()
+                     ) -> list[WorldDetection]:
     """The detector's detections (model.detector.Detection, upright frame, best first) as
-    protocol Detections in the world, each with its T_world_base (4,4)."""
+    protocol Detections in the world. A fitted one (model.refine.PoseFit, in the same order)
+    is placed at its refined pose, its box moved with it, and carries ``verified``/``fit``."""
     out = []
-    for d in found:
-        T_world_base, center = detection_to_world(cloud.T_world_upright, d.T_upright_base,
-                                                  d.box[:3], d.box[3:6])
-        out.append((Detection(score=float(d.score), center=center.tolist(),
-                              size=[float(x) for x in d.box[3:6]],
-                              T_world_base=T_to_list(T_world_base)), T_world_base))
+    for k, d in enumerate(found):
+        f = fits[k] if k < len(fits) else None
+        T_ub = d.T_upright_base if f is None else f.T_upright_base
+        # The box keeps its offset from the base: it moves with the refined pose.
+        center_u = T_ub[:3, :3] @ (d.T_upright_base[:3, :3].T
+                                   @ (d.box[:3] - d.T_upright_base[:3, 3])) + T_ub[:3, 3]
+        T_world_base, center = detection_to_world(cloud.T_world_upright, T_ub, center_u,
+                                                  d.box[3:6])
+        msg = Detection(score=float(d.score), center=center.tolist(),
+                        size=[float(x) for x in d.box[3:6]], T_world_base=T_to_list(T_world_base),
+                        verified=bool(f is not None and f.verified),
+                        fit=None if f is None else Fit(**f.fit_dict))
+        sp = float(np.sqrt(max((f.cov[0, 0] + f.cov[1, 1]) / 2, 0.0))) if f is not None else 1.0
+        sy = float(np.sqrt(max(f.cov[3, 3], 0.0))) if f is not None else 1.0
+        out.append(WorldDetection(msg, T_world_base, sp, sy))
     return out
 
 
-def frame_calibration(cloud: UprightCloud, found: Sequence[tuple[Detection, np.ndarray]],
-                      cal: SessionCalibration, min_score: float) -> Calibration | None:
-    """This frame's calibration and the session's fused one; None without T_map_base (or
-    while there is neither)."""
+def frame_calibration(cloud: UprightCloud, found: Sequence[WorldDetection],
+                      cal: SessionCalibration, min_score: float, loc_sigma_m: float = 0.02,
+                      loc_sigma_yaw_rad: float = np.radians(0.5)) -> Calibration | None:
+    """This frame's calibration and the session's fused one; None without T_map_base.
+
+    Only the best *verified* detection (scoring at least ``min_score``) calibrates, weighed by
+    its measured uncertainty plus the robot's localisation noise. The fused estimate is given
+    from the first frame with T_map_base, ``status`` searching (no T_map_world) until enough
+    verified frames agree.
+    """
     if cloud.T_map_base is None:
         return None
     frame_cal = None
-    if found and found[0][0].score >= min_score:
-        T_map_world = cal.add(cloud.T_map_base, found[0][1])
+    best = next((d for d in found if d.msg.verified and d.msg.score >= min_score), None)
+    if best is not None:
+        T_map_world = cal.add(cloud.T_map_base, best.T_world_base,
+                              float(np.hypot(best.sigma_pos_m, loc_sigma_m)),
+                              float(np.hypot(best.sigma_yaw_rad, loc_sigma_yaw_rad)))
         frame_cal = FrameCalibration(T_map_world=T_to_list(T_map_world))
     est = cal.fused
-    fused = None if est is None else Fused(
-        T_map_world=T_to_list(est.T_map_world), frames=est.frames,
-        inliers=est.inliers, sigma_t_m=est.sigma_t_m, sigma_yaw_deg=est.sigma_yaw_deg)
-    if frame_cal is None and fused is None:
-        return None
+    status = cal.status
+    if est is None or status == "searching":
+        # Nothing fused yet: the uncertainty is unbounded, sent as finite sentinels (JSON has
+        # no infinity) that no lock threshold can pass.
+        fused = Fused(T_map_world=None, status="searching", frames=len(cal),
+                      inliers=0 if est is None else est.inliers,
+                      sigma_t_m=UNKNOWN_SIGMA_T_M if est is None else est.sigma_t_m,
+                      sigma_yaw_deg=UNKNOWN_SIGMA_YAW_DEG if est is None else est.sigma_yaw_deg)
+    else:
+        fused = Fused(T_map_world=T_to_list(est.T_map_world), status=status, frames=est.frames,
+                      inliers=est.inliers, sigma_t_m=est.sigma_t_m,
+                      sigma_yaw_deg=est.sigma_yaw_deg)
     return Calibration(frame=frame_cal, fused=fused)
 
 
 def make_result(inference: Inference, t_received: float, cal: SessionCalibration,
-                min_score: float, dropped: int) -> Result:
+                min_score: float, dropped: int, loc_sigma_m: float = 0.02,
+                loc_sigma_yaw_deg: float = 0.5) -> Result:
     """The Result of one frame. ``t_received``: perf_counter when its message arrived (the
     start of total_ms); ``dropped``: frames of the session replaced since its last result."""
     cloud: UprightCloud = inference.prepared
-    found = world_detections(cloud, inference.detections)
-    calibration = frame_calibration(cloud, found, cal, min_score)
+    found = world_detections(cloud, inference.detections, inference.fits)
+    calibration = frame_calibration(cloud, found, cal, min_score, loc_sigma_m,
+                                    np.radians(loc_sigma_yaw_deg))
     total_s = time.perf_counter() - t_received
     timing = Timing(queue_ms=inference.queue_s * 1e3, decode_ms=inference.decode_s * 1e3,
-                    detect_ms=inference.detect_s * 1e3, total_ms=total_s * 1e3)
-    return Result(seq=cloud.seq, t=cloud.t, detections=[d for d, _ in found],
+                    detect_ms=inference.detect_s * 1e3, total_ms=total_s * 1e3,
+                    verify_ms=inference.verify_s * 1e3)
+    return Result(seq=cloud.seq, t=cloud.t, detections=[d.msg for d in found],
                   calibration=calibration, timing=timing, dropped=dropped)

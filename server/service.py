@@ -40,6 +40,7 @@ class Service:
         self.failure: str | None = None  # why it failed to load ("Type: message")
         self.failure_exc: BaseException | None = None
         self.detector: Any = None
+        self.fitter: Any = None  # model.refine.PoseFitter, loaded with the detector
         self.model_info: ModelInfo | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
         self.pool: ThreadPoolExecutor | None = None
@@ -62,7 +63,8 @@ class Service:
             metrics=self.metrics, queue_size=s.queue_size, max_batch=s.max_batch,
             max_wait_s=s.max_wait_ms / 1000.0,
             on_ready=lambda det: self.loop.call_soon_threadsafe(self._set_loaded, det),
-            on_failed=lambda e: self.loop.call_soon_threadsafe(self._set_failed, e))
+            on_failed=lambda e: self.loop.call_soon_threadsafe(self._set_failed, e),
+            verify=self._verify if s.verify else None)
         self.worker.start()
 
     async def stop(self) -> None:
@@ -81,9 +83,25 @@ class Service:
         torch.set_num_threads(threads)
         t0 = time.perf_counter()
         det = Detector.load(self.settings.checkpoint, device=self.settings.device)
+        if self.settings.verify:
+            from robocal.model.refine import FitConfig, PoseFitter
+            from robocal.model.robot_model import load_robot_model
+
+            prof = det.profile
+            self.fitter = PoseFitter(load_robot_model(prof), FitConfig(),
+                                     box_min=prof.box_min, box_max=prof.box_max)
         log.info("model loaded in %.1f s: %s on %s, %d torch threads", time.perf_counter() - t0,
                  self.settings.checkpoint or "shipped weights", det.device, threads)
         return det
+
+    def _verify(self, prepared: Any, detections: list[Any]) -> list[Any]:
+        """Refine and verify the frame's best detections (model/refine.py), in the worker."""
+        joints = prepared.joints
+        if joints is not None and not set(self.fitter.model.joint_names()) <= set(joints):
+            joints = None  # not all of the arm's joints: its pose is unknown
+        return [self.fitter.fit(prepared.points_upright, d.T_upright_base, joints)
+                for d in detections[: self.settings.verify_top_k]
+                if d.score >= self.settings.verify_min_score]
 
     def _warmup(self, det: Any) -> None:
         warm_up(det, self.worker.max_batch or 1)

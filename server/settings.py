@@ -60,6 +60,24 @@ class Settings(BaseSettings):
         0.3, ge=0.0, le=1.0, description="Best detections below this give no calibration.")
     inlier_yaw_deg: float = Field(10.0, gt=0.0)
     inlier_pos_m: float = Field(0.3, gt=0.0)
+    # Only verified detections calibrate (model/refine.py): refined to the robot's surface,
+    # checked against its geometric model along the camera's rays.
+    verify: bool = Field(True, description="Refine and verify detections against the robot's "
+                                           "geometric model (false: none is verified).")
+    verify_top_k: int = Field(2, ge=1, description="Detections per frame refined and verified.")
+    verify_min_score: float = Field(0.1, ge=0.0, le=1.0,
+                                    description="Detections below this score are not fitted.")
+    # The robot's own localisation noise per frame (AMCL-like), added to each frame's
+    # measured detection uncertainty in the fusion.
+    loc_sigma_m: float = Field(0.02, gt=0.0)
+    loc_sigma_yaw_deg: float = Field(0.5, gt=0.0)
+    # status: converging once lock_min_frames verified frames agree, locked when the fused
+    # one-sigma uncertainty at the robot is within these.
+    lock_min_frames: int = Field(10, ge=1)
+    lock_sigma_t_m: float = Field(0.01, gt=0.0)
+    lock_sigma_yaw_deg: float = Field(0.3, gt=0.0)
+    search_min_frames: int = Field(3, ge=1, description="Consistent verified frames before "
+                                                        "a fused T_map_world is given.")
 
     # Recording (server/recorder.py): every validated frame and its detection, as a dataset.
     record_dir: Path | None = Field(

@@ -50,6 +50,8 @@ class Inference:
     queue_s: float  # submitted -> its batch started
     detect_s: float  # the whole batch's model time
     batch_size: int
+    fits: list[Any] = field(default_factory=list)  # model.refine.PoseFit per detection fitted
+    verify_s: float = 0.0  # refinement and verification of this frame's detections
 
 
 @dataclass(eq=False)
@@ -88,8 +90,10 @@ class InferenceWorker:
     def __init__(self, load: Callable[[], Any], warmup: Callable[[Any], None] | None,
                  pool: concurrent.futures.Executor, metrics: Metrics, queue_size: int,
                  max_batch: int | None, max_wait_s: float, on_ready: Callable[[Any], None],
-                 on_failed: Callable[[BaseException], None]) -> None:
+                 on_failed: Callable[[BaseException], None],
+                 verify: Callable[[Any, list[Any]], list[Any]] | None = None) -> None:
         self._load, self._warmup, self._pool = load, warmup, pool
+        self._verify = verify  # (prepared, detections) -> fits, after each detection
         self._metrics = metrics
         self.queue_size = queue_size
         self.max_batch = max_batch  # None until the model's device is known
@@ -257,9 +261,18 @@ class InferenceWorker:
         dt = time.perf_counter() - t0
         self._metrics.batch_size.observe(len(ready))
         for (j, prepared, decode_s), out, err in zip(ready, outs, errs, strict=True):
+            fits, verify_s = [], 0.0
+            if err is None and out and self._verify is not None:
+                t1 = time.perf_counter()
+                try:
+                    fits = self._verify(prepared, out)
+                except Exception:  # noqa: BLE001 - unverified, not failed: the frame is answered
+                    log.exception("verification failed (session %s)", j.key)
+                verify_s = time.perf_counter() - t1
             prepared.points_upright = None  # the cloud is done with; keep the rest
             res = None if err is not None else Inference(prepared, out, decode_s,
-                                                         t0 - j.t_submitted, dt, len(ready))
+                                                         t0 - j.t_submitted, dt, len(ready),
+                                                         fits, verify_s)
             j.loop.call_soon_threadsafe(_resolve, j.future, res, err)
         self._busy = 0
 

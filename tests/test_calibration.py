@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from robocal.server.calibration import (
+    SIGMA_POS_M,
+    SIGMA_YAW_RAD,
     R_level,
     SessionCalibration,
     frame_T_map_world,
@@ -141,7 +143,44 @@ def test_noise_free_fusion_is_exact() -> None:
     est = fuse(truth, T_wb, up)
     np.testing.assert_allclose(est.T_map_world, T_mw, atol=1e-9)
     assert est.frames == est.inliers == 10
-    assert est.sigma_t_m < 1e-9 and est.sigma_yaw_deg < 1e-9
+    # The uncertainty is the priors' over the frames, not the (zero) spread of exact data.
+    assert est.sigma_t_m > 0 and 0 < est.sigma_yaw_deg < np.degrees(SIGMA_YAW_RAD)
+
+
+def test_uncertainty_shrinks_with_frames_and_weighs_them() -> None:
+    up, T_mw, truth, T_mb, T_wb, _ = make_session(3, 40, 0.0, sigma_m=0.02, sigma_deg=0.5)
+    few = fuse(T_mb[:10], T_wb[:10], up, sigma_pos_m=[0.02] * 10,
+               sigma_yaw_rad=[np.radians(0.5)] * 10)
+    many = fuse(T_mb, T_wb, up, sigma_pos_m=[0.02] * 40, sigma_yaw_rad=[np.radians(0.5)] * 40)
+    assert many.sigma_t_m < few.sigma_t_m and many.sigma_yaw_deg < few.sigma_yaw_deg
+    # sqrt(N) shrinkage of the yaw: 4x the frames, about half the sigma.
+    assert 0.4 < many.sigma_yaw_deg / few.sigma_yaw_deg < 0.6
+    # A frame far off but declared uncertain barely moves the estimate; declared certain, it
+    # pulls it (both inside the consensus tolerances).
+    off = make_T(T_wb[0][:3, :3], T_wb[0][:3, 3] + [0.15, 0.0, 0.0])
+    sig = [0.02] * 10
+    loose = fuse(T_mb[:10], [off, *T_wb[1:10]], up, sigma_pos_m=[2.0, *sig[1:]],
+                 sigma_yaw_rad=[np.radians(0.5)] * 10)
+    tight = fuse(T_mb[:10], [off, *T_wb[1:10]], up, sigma_pos_m=[0.002, *sig[1:]],
+                 sigma_yaw_rad=[np.radians(0.5)] * 10)
+    _, d_loose = errors(loose.T_map_world, few.T_map_world, T_mb[:1])
+    _, d_tight = errors(tight.T_map_world, few.T_map_world, T_mb[:1])
+    assert d_loose < 0.005 < d_tight
+
+
+def test_status_searching_converging_locked() -> None:
+    up, T_mw, truth, T_mb, T_wb, _ = make_session(4, 30, 0.0, sigma_m=0.005, sigma_deg=0.1,
+                                                  loc_sigma_m=0.005)
+    cal = SessionCalibration(up, search_min=3, lock_min=10, lock_sigma_t_m=0.01,
+                             lock_sigma_yaw_deg=0.3)
+    seen = []
+    for k in range(30):
+        cal.add(T_mb[k], T_wb[k], 0.01, np.radians(0.2))
+        seen.append(cal.status)
+    assert seen[:2] == ["searching"] * 2 and seen[2] == "converging" and seen[-1] == "locked"
+    assert seen.index("locked") >= 9  # never locked on fewer than lock_min frames
+    cal.reset()
+    assert cal.status == "searching" and cal.fused is None
 
 
 @pytest.mark.parametrize("seed", range(12))
@@ -192,7 +231,9 @@ def test_flipped_frames_only_minority_and_static_robot() -> None:
 def test_single_frame_and_disagreeing_pair() -> None:
     up, T_mw, truth, T_mb, T_wb, _ = make_session(5, 2, 0.0)
     one = fuse(T_mb[:1], T_wb[:1], up)
-    assert one.frames == one.inliers == 1 and one.sigma_t_m == 0 and one.sigma_yaw_deg == 0
+    assert one.frames == one.inliers == 1
+    # One frame: the prior's own uncertainty (3 axes of SIGMA_POS_M).
+    assert one.sigma_t_m == pytest.approx(np.sqrt(3) * SIGMA_POS_M)
     # The 4-DoF projection of the frame's own estimate.
     T1 = frame_T_map_world(T_mb[0], T_wb[0])
     assert rotation_angle_deg(one.T_map_world[:3, :3].T @ T1[:3, :3]) < 0.5

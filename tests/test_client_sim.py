@@ -224,11 +224,8 @@ def test_summary_counts_rates_latency_and_the_verdict() -> None:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory):
-    ckpt = write_random_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
-    # calibration_min_score 0: the random model's scores say nothing, but every detection
-    # should still go through the calibration path.
-    with live_server(Settings(checkpoint=ckpt, device="cpu", calibration_min_score=0.0,
-                              token="sim-token")) as srv:
+    # The shipped model: only verified detections calibrate, and a random model's never are.
+    with live_server(Settings(device="cpu", token="sim-token")) as srv:
         yield srv
 
 
@@ -251,9 +248,12 @@ def test_replayed_session_against_a_real_server(server, two_sequences: Path) -> 
     answered = [r for r in recs if r.answered]
     assert len(answered) >= 3 and all(r.error is None for r in recs)
     assert all(r.rtt_ms > 0 and r.rtt_ms >= r.server_ms * 0.5 for r in answered)
-    # Each frame with a detection got its calibration scored against its own sequence's truth.
-    scored = [r for r in answered if r.detections]
-    assert scored and all(r.frame_err is not None and r.fused_err is not None for r in scored)
+    # Each frame with a verified detection got its calibration scored against its own
+    # sequence's truth; the fused one once the session left searching.
+    scored = [r for r in answered if r.verified]
+    assert scored and all(r.frame_err is not None for r in scored)
+    assert all((r.fused_err is not None) == (r.fused_status != "searching") for r in scored)
+    assert all(r.frame_err.at_robot_m < 0.05 for r in scored)
     # The fused estimate restarted with the second sequence.
     second = [r for r in scored if r.sequence == recs[-1].sequence]
     assert all(r.fused_frames <= 3 for r in second)

@@ -94,11 +94,16 @@ def same_result(a: dict[str, Any], b: dict[str, Any]) -> None:
     assert ("calibration" in a) == ("calibration" in b)
     if "calibration" in a:
         ca, cb = a["calibration"], b["calibration"]
-        np.testing.assert_allclose(ca["frame"]["T_map_world"], cb["frame"]["T_map_world"],
-                                   atol=1e-9)
-        np.testing.assert_allclose(ca["fused"]["T_map_world"], cb["fused"]["T_map_world"],
-                                   atol=1e-9)
+        assert [d["verified"] for d in a["detections"]] == \
+            [d["verified"] for d in b["detections"]]
+        for part in ("frame", "fused"):
+            ta = (ca.get(part) or {}).get("T_map_world")
+            tb = (cb.get(part) or {}).get("T_map_world")
+            assert (ta is None) == (tb is None), part
+            if ta is not None:
+                np.testing.assert_allclose(ta, tb, atol=1e-9)
         assert ca["fused"]["frames"] == cb["fused"]["frames"]
+        assert ca["fused"]["status"] == cb["fused"]["status"]
 
 
 # -- HTTP ------------------------------------------------------------------------------------
@@ -200,13 +205,15 @@ def test_stream_sequence_in_order(server: LiveServer, ds: Dataset) -> None:
         assert welcome["type"] == "welcome" and welcome["protocol"] == 1
         assert welcome["session"] and welcome["model"]["robot"] == "husky_iiwa"
         assert set(welcome["limits"]) == {"max_message_bytes", "max_points"}
+        verified = 0
         for i in range(10):
             frame = ds.frame(i)
             await c.send(frame_msg(frame, seq=100 + i))
             r = await c.recv()
             assert r["type"] == "result" and r["seq"] == 100 + i and r["t"] == frame.t
             assert r["dropped"] == 0 and r["detections"]
-            assert set(r["timing"]) == {"queue_ms", "decode_ms", "detect_ms", "total_ms"}
+            assert set(r["timing"]) == {"queue_ms", "decode_ms", "detect_ms", "total_ms",
+                                        "verify_ms"}
             assert r["timing"]["total_ms"] >= r["timing"]["detect_ms"] > 0
             scores = [d["score"] for d in r["detections"]]
             assert scores == sorted(scores, reverse=True) and 0 <= scores[-1] <= scores[0] <= 1
@@ -215,20 +222,33 @@ def test_stream_sequence_in_order(server: LiveServer, ds: Dataset) -> None:
                 # the box centre in the world is the profile's centre carried by the pose
                 np.testing.assert_allclose(T_wb[:3, :3] @ profile_center + T_wb[:3, 3],
                                            d["center"], atol=1e-6)
-                assert len(d["size"]) == 3
+                assert len(d["size"]) == 3 and isinstance(d["verified"], bool)
             cal = r["calibration"]
-            T_wb = T_from_list(r["detections"][0]["T_world_base"])
-            np.testing.assert_allclose(cal["frame"]["T_map_world"],
-                                       T_to_list(frame.T_map_base @ inv_T(T_wb)), atol=1e-9)
+            best = next((d for d in r["detections"] if d["verified"]), None)
+            # Only a verified detection calibrates, at its refined pose.
+            if best is None:
+                assert cal.get("frame") is None
+            else:
+                assert set(best["fit"]) == {"rmse_m", "inlier_frac", "coverage"}
+                T_wb = T_from_list(best["T_world_base"])
+                np.testing.assert_allclose(cal["frame"]["T_map_world"],
+                                           T_to_list(frame.T_map_base @ inv_T(T_wb)), atol=1e-9)
+                verified += 1
             fused = cal["fused"]
-            assert fused["frames"] == i + 1 and 1 <= fused["inliers"] <= i + 1
-            R = assert_rigid(fused["T_map_world"])[:3, :3]
-            np.testing.assert_allclose(R @ [0, 1, 0], [0, 0, 1], atol=1e-9)  # up -> map +z
-            assert fused["sigma_t_m"] >= 0 and fused["sigma_yaw_deg"] >= 0
+            assert fused["frames"] == verified and fused["inliers"] <= verified
+            assert fused["status"] in ("searching", "converging", "locked")
+            if fused["status"] != "searching":
+                R = assert_rigid(fused["T_map_world"])[:3, :3]
+                np.testing.assert_allclose(R @ [0, 1, 0], [0, 0, 1], atol=1e-9)  # up -> +z
+                assert fused["sigma_t_m"] >= 0 and fused["sigma_yaw_deg"] >= 0
+            else:
+                assert fused.get("T_map_world") is None
+        # (a random model's detections verify only by chance: tests/test_verify.py has the
+        # shipped model's)
         # reset: the next frame starts a new fusion; a frame without T_map_base has none
         await c.send({"type": "reset"})
         await c.send(frame_msg(ds.frame(0), seq=200))
-        assert (await c.recv())["calibration"]["fused"]["frames"] == 1
+        assert (await c.recv())["calibration"]["fused"]["frames"] <= 1
         await c.send(frame_msg(ds.frame(1), seq=201, with_map=False))
         assert "calibration" not in await c.recv()
         await c.send({"type": "bye"})

@@ -110,20 +110,31 @@ class Sensor(_Message):
     intrinsics: Intrinsics | None = None
 
 
+class Fit(_Message):
+    rmse_m: float = Field(description="residual of the observed points on the posed model")
+    inlier_frac: float = Field(description="share of the observed points in the robot's box "
+                                           "that lie on the model")
+    coverage: float = Field(description="share of the model's visible surface observed")
+
+
 class Detection(_Message):
-    score: float = Field(description="0 to 1")
+    score: float = Field(description="0 to 1, the detector's")
     center: Vec3 = Field(description="box centre, world frame")
     size: Vec3 = Field(description="full sizes along base x, base y, up (m)")
     T_world_base: Transform
+    verified: bool = Field(False, description="the robot's geometric model, placed at "
+                                              "T_world_base, explains the observed points")
+    fit: Fit | None = None
 
 
 class Fused(_Message):
-    T_map_world: Transform
-    frames: int = Field(description="frames in the fusion (with a detection and T_map_base)")
+    T_map_world: Transform | None = Field(None, description="absent while searching")
+    status: Literal["searching", "converging", "locked"] = "searching"
+    frames: int = Field(description="frames in the fusion (verified, with T_map_base)")
     inliers: int
-    sigma_t_m: float = Field(description="RMS distance of the inlier frames' T_map_world "
-                                         "translations from the fused one")
-    sigma_yaw_deg: float = Field(description="RMS of the inlier frames' yaw about the fused")
+    sigma_t_m: float = Field(description="one-sigma translation uncertainty at the robot's "
+                                         "latest position")
+    sigma_yaw_deg: float = Field(description="one-sigma yaw uncertainty")
 
 
 class FrameCalibration(_Message):
@@ -141,6 +152,7 @@ class Timing(_Message):
     decode_ms: float
     detect_ms: float
     total_ms: float
+    verify_ms: float = Field(0.0, description="refinement and verification (in total_ms)")
 
 
 class ModelInfo(_Message):
@@ -175,6 +187,8 @@ class Frame(_Message):
     points: Array | None = Field(None, description="float32 N x 3, camera frame")
     T_world_camera: Transform
     T_map_base: Transform | None = None
+    joints: dict[str, float] | None = Field(
+        None, description="the robot's joint positions at t, keyed by URDF joint names")
 
 
 class Reset(_Message):
@@ -200,6 +214,7 @@ class PredictRequest(_Message):
     points: Array | None = None
     T_world_camera: Transform | None = None
     T_map_base: Transform | None = None
+    joints: dict[str, float] | None = None
     sensor: Sensor | None = None
     world_up: Vec3 | None = None
 
