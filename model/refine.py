@@ -46,17 +46,20 @@ class FitConfig:
     crop_margin_m: float = 0.35  # how far around the detected box to take observed points
     zbuffer_rad: float = 0.006  # visibility bins (about 1.7 long-throw pixels)
     zbuffer_depth_m: float = 0.04  # a model point within this of the nearest one is visible
-    coarse_iters: int = 6
+    coarse_iters: int = 14
     fine_iters: int = 8
-    coarse_corr_m: tuple[float, float] = (0.20, 0.06)  # max correspondence, first to last
+    coarse_corr_m: tuple[float, float] = (0.40, 0.05)  # max correspondence, first to last
     fine_corr_m: tuple[float, float] = (0.05, 0.02)
     starts: int = 8  # yaw starts: the detector's, its flip, then 45-degree steps between
+    good_enough: float = 0.85  # share of the visible surface explained that ends the search
     # verification
     ray_rad: float = 0.006  # a measured point within this angle is on the model point's ray
     on_surface_m: float = 0.03  # |range difference| that counts as "on the surface"
     through_m: float = 0.10  # measured this much beyond the surface: seen through it
-    min_coverage: float = 0.45
-    min_inlier_frac: float = 0.60
+    # Measured on a tuning set (arm moving, the real lens, decoys): correct fits had
+    # coverage >= 0.67 and inlier_frac >= 0.94 (5th percentiles), wrong ones <= 0.53 / 0.83.
+    min_coverage: float = 0.60
+    min_inlier_frac: float = 0.88
     max_rmse_m: float = 0.025
     max_seen_through: float = 0.15
     min_visible: int = 80  # model points the camera can see: fewer, nothing to verify on
@@ -159,11 +162,15 @@ class PoseFitter:
         tree = cKDTree(near)
         # Starts: the detector's heading, its flip, and the headings between, 45 degrees
         # apart: a detector off by tens of degrees, or backwards, starts outside the basin.
-        starts = [yaw0 + k * np.pi / 4 for k in (0, 4, 1, -1, 2, -2, 3, -3)]
-        if cfg.starts < len(starts):
-            starts = starts[: cfg.starts]
-        results = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]), cfg.coarse_iters,
-                             cfg.coarse_corr_m) for y in starts]
+        starts = [yaw0 + k * np.pi / 4 for k in (0, 4, 1, -1, 2, -2, 3, -3)][: cfg.starts]
+        results = []
+        for k, y in enumerate(starts):
+            results.append(self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]),
+                                     cfg.coarse_iters, cfg.coarse_corr_m))
+            # The detector's heading or its flip explains the surface: no need to look round.
+            if k == 1 and max(r[1] / max(r[3], 1) for r in results) >= cfg.good_enough:
+                break
+        starts = starts[: len(results)]
         best = max(range(len(results)), key=lambda i: results[i][1])
         # The arm's shoulder tells front from back where the Husky alone does not.
         if joints is None and self.arm_region is not None and best in (0, 1):
@@ -171,8 +178,8 @@ class PoseFitter:
             s = [r[1] for r in results[:2]]
             if abs(s[0] - s[1]) < 0.1 * max(s) and a[1 - best] > 2 * max(a[best], 1):
                 best = 1 - best
-        params, _, _ = results[best]
-        params, _, H = self._icp(tree, near, P, N, params, cfg.fine_iters, cfg.fine_corr_m)
+        params = results[best][0]
+        params, _, H, _ = self._icp(tree, near, P, N, params, cfg.fine_iters, cfg.fine_corr_m)
         T = _pose(*params)
         fit = self._verify(cloud, near, tree, P, N, T, joints, H)
         fit.starts = len(starts)
@@ -213,11 +220,13 @@ class PoseFitter:
 
     def _icp(self, tree: cKDTree, near: np.ndarray, P: np.ndarray, N: np.ndarray,
              params: np.ndarray, iters: int, corr: tuple[float, float]
-             ) -> tuple[np.ndarray, float, np.ndarray]:
-        """4-DoF robust point-to-plane ICP -> (x, y, z, yaw), score, information (4,4)."""
+             ) -> tuple[np.ndarray, float, np.ndarray, int]:
+        """4-DoF robust point-to-plane ICP -> (x, y, z, yaw), score (surface points within
+        3 cm), information (4,4), visible model points."""
         params = params.astype(np.float64).copy()
         H = np.zeros((4, 4))
         score = 0.0
+        n_vis = 0
         for it in range(iters):
             d_max = corr[0] + (corr[1] - corr[0]) * it / max(iters - 1, 1)
             R = rot_z(params[3])
@@ -249,9 +258,10 @@ class PoseFitter:
             t = Rd @ (params[:3] - c) + c + delta[:3]
             params = np.array([t[0], t[1], t[2], params[3] + delta[3]])
             score = float(np.sum(np.abs(r) < 0.03))  # surface points explained, not a share
+            n_vis = int(vis.sum())
             if np.abs(delta[:3]).max() < 1e-4 and abs(delta[3]) < 1e-4:
                 break
-        return params, score, H
+        return params, score, H, n_vis
 
     def _arm_count(self, cloud: np.ndarray, T: np.ndarray) -> int:
         if self.arm_region is None:
