@@ -133,14 +133,14 @@ def expect_protocol_outcome(fn: Callable[[], Any], codes: set[str] | None = None
 
 
 def check_cloud(out: Any) -> None:
-    """A decoded frame is what the detector takes: (N,3) float32, N bounded, a finite pose
-    and a finite t (the result echoes it, and JSON has no NaN). That the points themselves
-    are finite is a known gap for huge coordinates: test_huge_coordinates_stay_finite."""
+    """A decoded frame is what the detector takes: (N,3) float32 and finite, N bounded, a
+    finite pose and a finite t (the result echoes it, and JSON has no NaN)."""
     if isinstance(out, ProtocolError):
         return
     pts = out.points_upright
     assert pts.dtype == np.float32 and pts.ndim == 2 and pts.shape[1] == 3
     assert len(pts) <= LIMITS.max_points
+    assert np.isfinite(pts).all(), "non-finite points reach the detector"
     assert math.isfinite(out.t)
     assert np.isfinite(out.T_world_upright).all()
 
@@ -512,16 +512,17 @@ def _pitched(deg: float) -> list[float]:
     return [1.0, 0, 0, 0, 0, c, -s, 0, 0, s, c, 0, 0, 0, 0, 1]
 
 
-@pytest.mark.xfail(reason="server/prep.py (not robocal.wire): finite but huge float32 "
-                          "coordinates (~1e38) overflow to inf in the upright transform of a "
-                          "pitched camera; decode_frame should drop non-finite points after "
-                          "it", strict=False)
 def test_huge_coordinates_stay_finite() -> None:
-    pts = np.full((10, 3), 3e38, np.float32)
-    obj = {"type": "frame", "seq": 1, "t": 0.0, "T_world_camera": _pitched(30),
-           "points": encode_array(pts, "raw")}
-    out = stream_frame(obj)
-    assert isinstance(out, ProtocolError) or np.isfinite(out.points_upright).all()
+    """Finite float32 coordinates near 3e38 overflow to inf in the upright transform of a
+    pitched camera (found by these tests; server/prep.py drops them since)."""
+    for n_normal in (0, 5):  # only huge points: bad_frame; else the finite ones remain
+        pts = np.full((10 + n_normal, 3), 3e38, np.float32)
+        pts[10:] = 1.0
+        obj = {"type": "frame", "seq": 1, "t": 0.0, "T_world_camera": _pitched(30),
+               "points": encode_array(pts, "raw")}
+        out = expect_protocol_outcome(lambda obj=obj: stream_frame(obj), {"bad_frame"})
+        check_cloud(out)
+        assert isinstance(out, ProtocolError) == (n_normal == 0)
 
 
 def test_predict_request_model_matches_frame() -> None:
