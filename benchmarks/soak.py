@@ -13,7 +13,9 @@ what a soak needs on top of a load test:
 
 - the server's resident memory (RSS, the process and its children), sampled every
   ``--sample-s`` seconds, and a least-squares slope over the second half of the run (the
-  first half holds the warm-up: allocator pools, torch's caches), in MB per hour;
+  first half holds the warm-up: allocator pools, torch's caches), in MB per hour, with its
+  standard error: RSS swings by tens of MB as the allocator's pools come and go, so growth
+  fails the run only where the slope exceeds the limit by more than two standard errors;
 - every frame accounted for, per session and in total: answered + dropped + errors = sent
   (PROTOCOL.md: a frame replaced while waiting counts in the next result's ``dropped``,
   each frame is answered at most once, so a frame answered twice or lost unbalances it);
@@ -115,26 +117,27 @@ class Memory:
         return (np.array([s.t_s for s in ok], dtype=np.float64),
                 np.array([s.rss_mb for s in ok], dtype=np.float64))
 
-    def slope_mb_per_h(self) -> float | None:
-        """Least-squares slope of RSS over the second half of the run, MB per hour."""
+    def slope_mb_per_h(self) -> tuple[float, float] | None:
+        """Least-squares slope of RSS over the second half of the run and its standard
+        error, MB per hour (None with fewer than 4 samples there)."""
         t, rss = self.values()
-        if t.size < 3:
+        late = t >= t[-1] / 2 if t.size else t.astype(bool)
+        if late.sum() < 4:
             return None
-        late = t >= t[-1] / 2
-        if late.sum() < 3:
-            return None
-        slope_per_s = np.polyfit(t[late], rss[late], 1)[0]
-        return float(slope_per_s * 3600.0)
+        (slope, _), cov = np.polyfit(t[late], rss[late], 1, cov=True)
+        return float(slope * 3600.0), float(np.sqrt(cov[0, 0]) * 3600.0)
 
     def summary(self) -> dict[str, Any]:
         t, rss = self.values()
+        fit = self.slope_mb_per_h()
         loads = [s.load1 for s in self.samples]
         return {
             "samples": len(rss),
             "start_mb": float(rss[0]) if rss.size else None,
             "end_mb": float(rss[-1]) if rss.size else None,
             "peak_mb": float(rss.max()) if rss.size else None,
-            "second_half_slope_mb_per_h": self.slope_mb_per_h(),
+            "second_half_slope_mb_per_h": None if fit is None else fit[0],
+            "second_half_slope_se_mb_per_h": None if fit is None else fit[1],
             "load_avg_1min": {"min": min(loads), "mean": float(np.mean(loads)),
                               "max": max(loads)} if loads else None,
         }
@@ -262,9 +265,11 @@ def main(argv: list[str] | None = None) -> int:
         failures.append(f"{report.errors} errors: {report.error_messages[:3]}")
     if not acc["balanced"]:
         failures.append(f"the account does not balance (total {acc['balance']:+d})")
-    slope = mem["second_half_slope_mb_per_h"]
-    if slope is not None and slope > args.max_growth_mb_h:
-        failures.append(f"RSS grows {slope:.1f} MB/h over the second half "
+    slope, se = mem["second_half_slope_mb_per_h"], mem["second_half_slope_se_mb_per_h"]
+    # The allocator's pools swing RSS by tens of MB at random: growth counts only where the
+    # slope is above the limit by more than twice its standard error.
+    if slope is not None and slope - 2 * se > args.max_growth_mb_h:
+        failures.append(f"RSS grows {slope:.1f} +- {se:.1f} MB/h over the second half "
                         f"(limit {args.max_growth_mb_h:g})")
     if server is not None and exit_code != 0:
         failures.append(f"the server exited with {exit_code} on SIGTERM")
@@ -302,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     console.print(
         f"RSS start {mem['start_mb']:.0f} MB, end {mem['end_mb']:.0f} MB, peak "
         f"{mem['peak_mb']:.0f} MB, second-half slope "
-        f"{'-' if slope is None else f'{slope:+.1f}'} MB/h; round trip p50 "
+        f"{'-' if slope is None else f'{slope:+.1f} +- {se:.1f}'} MB/h; round trip p50 "
         f"{lat.p50 or float('nan'):.0f} ms, p95 {lat.p95 or float('nan'):.0f} ms; load average "
         f"{mem['load_avg_1min']['mean']:.2f} (max {mem['load_avg_1min']['max']:.2f}) on "
         f"{os.cpu_count()} CPUs" if mem["start_mb"] is not None else "RSS not sampled (no pid)",
