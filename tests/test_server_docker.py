@@ -201,6 +201,19 @@ def test_warm_numba_fills_the_cache_once(tmp_path: Path) -> None:
     assert after == before  # nothing recompiled, nothing rewritten
 
 
+def test_warm_numba_checks_every_kernel_module() -> None:
+    """Every module of the server's packages with numba kernels is one warm_numba.py checks
+    (a new one would otherwise compile in every container, unnoticed)."""
+    sys.path.insert(0, str(DOCKER))
+    try:
+        import warm_numba
+    finally:
+        sys.path.remove(str(DOCKER))
+    with_kernels = {p.stem for folder in ("robocal", "model", "server")
+                    for p in (ROOT / folder).rglob("*.py") if "@njit" in p.read_text()}
+    assert with_kernels == set(warm_numba.KERNEL_MODULES)
+
+
 def test_warm_numba_needs_a_cache_dir() -> None:
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     r = subprocess.run([sys.executable, str(DOCKER / "warm_numba.py")], env=env,
