@@ -220,15 +220,29 @@ def evaluate(data: str | Path, checkpoint: str | Path | None = None, device: str
     return compute_metrics(results, det.profile.box_center_base)
 
 
+def write_fit_json(ev: FitEvaluation, path: str | Path, **context) -> None:
+    """Both columns of a FitEvaluation, as write_json writes one."""
+    from robocal.model.dataset import write_atomic
+
+    doc = {**context, "joints": ev.joints, "detector": _finite(asdict(ev.detector)),
+           "verified": _finite(asdict(ev.verified)),
+           "fit_ms_median": _finite(ev.fit_ms_median), "fit_ms_p90": _finite(ev.fit_ms_p90),
+           "fp_verified_frames": ev.fp_verified_frames}
+    write_atomic(Path(path), json.dumps(doc, indent=2, allow_nan=False).encode())
+
+
+def _finite(v):  # NaN (nothing to measure) is not JSON: null
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_finite(x) for x in v]
+    return None if isinstance(v, float) and not np.isfinite(v) else v
+
+
 def write_json(metrics: Metrics, path: str | Path, **context) -> None:
     from robocal.model.dataset import write_atomic
 
-    def finite(v):  # NaN (nothing to measure) is not JSON: null
-        if isinstance(v, list):
-            return [finite(x) for x in v]
-        return None if isinstance(v, float) and not np.isfinite(v) else v
-
-    doc = {k: finite(v) for k, v in {**context, **asdict(metrics)}.items()}
+    doc = {k: _finite(v) for k, v in {**context, **asdict(metrics)}.items()}
     write_atomic(Path(path), json.dumps(doc, indent=2, allow_nan=False).encode())
 
 
@@ -298,8 +312,10 @@ def evaluate_fit(data: str | Path, checkpoint: str | Path | None = None, device:
         label = ds.label(fid)
         if label is None or not label.usable:
             continue
+        t0 = time.perf_counter()  # timed as evaluate() times it
         sample = ds.sample(fid, label=label)
         dets = det.detect(sample.points)
+        latency = 1000 * (time.perf_counter() - t0)
         hard = np.array([points_in_box(sample.points, b).sum() < min_points
                          for b in sample.boxes], dtype=bool)
         q = label.extra.get("joints") if joints else None
@@ -313,7 +329,7 @@ def evaluate_fit(data: str | Path, checkpoint: str | Path | None = None, device:
             fp_verified += 1
         raw.append(FrameResult(boxes=np.array([d.box for d in dets]).reshape(-1, 7),
                                scores=np.array([d.score for d in dets]), gt=sample.boxes,
-                               gt_hard=hard))
+                               gt_hard=hard, latency_ms=latency))
         ver.append(FrameResult(boxes=np.array(vboxes).reshape(-1, 7), scores=np.array(vscores),
                                gt=sample.boxes, gt_hard=hard))
         if progress:

@@ -46,7 +46,7 @@ class FitConfig:
     crop_margin_m: float = 0.35  # how far around the detected box to take observed points
     zbuffer_rad: float = 0.006  # visibility bins (about 1.7 long-throw pixels)
     zbuffer_depth_m: float = 0.04  # a model point within this of the nearest one is visible
-    coarse_iters: int = 14
+    coarse_iters: int = 20
     fine_iters: int = 8
     coarse_corr_m: tuple[float, float] = (0.40, 0.05)  # max correspondence, first to last
     fine_corr_m: tuple[float, float] = (0.05, 0.02)
@@ -60,10 +60,11 @@ class FitConfig:
     # coverage >= 0.67 and inlier_frac >= 0.94 (5th percentiles), wrong ones <= 0.53 / 0.83.
     min_coverage: float = 0.60
     min_inlier_frac: float = 0.88
-    max_rmse_m: float = 0.025
+    max_rmse_m: float = 0.02
     max_seen_through: float = 0.15
     min_visible: int = 80  # model points the camera can see: fewer, nothing to verify on
-    min_arm_points: int = 15  # observed points above the mount when the arm's pose is unknown
+    min_arm_points: int = 15  # shoulder rays measured before the arm's presence is judged
+    max_arm_through: float = 0.5  # share of them seen through: no arm stands there
     cov_scale: float = 25.0  # inflation of the information-matrix covariance (measured)
 
 
@@ -117,6 +118,7 @@ class PoseFitter:
         # Where the arm must stand whatever its joints: the links right above its mount (the
         # shoulder, which turns about the vertical only), as a vertical cylinder.
         self.arm_region = self._arm_region()
+        self._shoulder = self._shoulder_points()
 
     # -- the model in a pose ---------------------------------------------------------------------
     def _model(self, joints: dict[str, float] | None
@@ -146,6 +148,16 @@ class PoseFitter:
         z0 = float(T_joint[2, 3])
         return centre, 0.12, z0 + 0.03, z0 + 0.30
 
+    def _shoulder_points(self) -> np.ndarray | None:
+        """(K,3) base-frame samples of the first moving link (at its default angle), or None."""
+        poses, moving = self.model.link_poses(None)
+        first = [j.child for j in self.model.joints if moving[j.child] and not moving[j.parent]]
+        if not first or len(self.model.link_points[first[0]]) == 0:
+            return None
+        T = poses[first[0]]
+        P = self.model.link_points[first[0]].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        return P[voxel_first(P, self.cfg.model_voxel_m)]
+
     # -- the fit -------------------------------------------------------------------------------
     def fit(self, cloud: np.ndarray, T_upright_base0: np.ndarray,
             joints: dict[str, float] | None = None) -> PoseFit:
@@ -172,12 +184,15 @@ class PoseFitter:
                 break
         starts = starts[: len(results)]
         best = max(range(len(results)), key=lambda i: results[i][1])
-        # The arm's shoulder tells front from back where the Husky alone does not.
-        if joints is None and self.arm_region is not None and best in (0, 1):
-            a = [self._arm_count(near, _pose(*r[0])) for r in results[:2]]
-            s = [r[1] for r in results[:2]]
-            if abs(s[0] - s[1]) < 0.1 * max(s) and a[1 - best] > 2 * max(a[best], 1):
-                best = 1 - best
+        # The Husky alone is nearly symmetric front to back: where the two best headings
+        # explain the surface about equally, the one with something above the arm's mount
+        # wins (without joints the arm's pose is unknown, not its presence).
+        if joints is None and self.arm_region is not None and len(results) > 1:
+            a, b = sorted(range(len(results)), key=lambda i: results[i][1])[-2:][::-1]
+            if results[b][1] > 0.85 * results[a][1]:
+                arm = {i: self._arm_count(near, _pose(*results[i][0])) for i in (a, b)}
+                if arm[b] > 2 * max(arm[a], 1):
+                    best = b
         params = results[best][0]
         params, _, H, _ = self._icp(tree, near, P, N, params, cfg.fine_iters, cfg.fine_corr_m)
         T = _pose(*params)
@@ -257,7 +272,10 @@ class PoseFitter:
             Rd = rot_z(delta[3])
             t = Rd @ (params[:3] - c) + c + delta[:3]
             params = np.array([t[0], t[1], t[2], params[3] + delta[3]])
-            score = float(np.sum(np.abs(r) < 0.03))  # surface points explained, not a share
+            # Surface explained, less half of what the pose shows unexplained: a count alone
+            # favours poses that show more of the model, a share those that show little.
+            explained = float(np.sum(np.abs(r) < 0.03))
+            score = 1.5 * explained - 0.5 * float(vis.sum())
             n_vis = int(vis.sum())
             if np.abs(delta[:3]).max() < 1e-4 and abs(delta[3]) < 1e-4:
                 break
@@ -284,37 +302,19 @@ class PoseFitter:
         # Along the camera's rays: on, in front of, or behind each visible model point. The
         # measurements are z-buffered on a grid of ray directions (gnomonic, about the model's
         # mean direction): each cell keeps its nearest return, as the sensor's pixel would.
+        # Without joints the shoulder (the arm's first link, which turns about the vertical
+        # only) is asked the same: something must stand there, or be in front of it.
+        shoulder = joints is None and self._shoulder is not None
+        S = self._shoulder @ T[:3, :3].T + T[:3, 3] if shoulder else np.zeros((0, 3))
         covered = through = measured = 0
+        arm_measured = arm_through = 0
         if len(q):
-            rq = np.linalg.norm(q, axis=1)
-            dq = q / rq[:, None]
-            axis = dq.mean(axis=0)
-            axis /= np.linalg.norm(axis)
-            e1 = np.cross(axis, [0.0, 0.0, 1.0])
-            e1 /= max(np.linalg.norm(e1), 1e-9)
-            e2 = np.cross(axis, e1)
-            B = np.stack([e1, e2, axis], axis=1)  # upright -> (e1, e2, axis) coordinates
-            gq = dq @ B
-            gq = gq[:, :2] / gq[:, 2:3]
-            lo_g = gq.min(axis=0) - 2 * cfg.ray_rad
-            hi_g = gq.max(axis=0) + 2 * cfg.ray_rad
-            gc = cloud @ B
-            front = gc[:, 2] > 1e-6
-            gc, cl = gc[front], cloud[front]
-            uv = gc[:, :2] / gc[:, 2:3]
-            win = (uv >= lo_g).all(axis=1) & (uv <= hi_g).all(axis=1)
-            shape = np.ceil((hi_g - lo_g) / cfg.ray_rad).astype(np.int64) + 1
-            grid = np.full(int(shape[0] * shape[1]), np.inf)
-            cell = np.floor((uv[win] - lo_g) / cfg.ray_rad).astype(np.int64)
-            np.minimum.at(grid, cell[:, 0] * shape[1] + cell[:, 1],
-                          np.linalg.norm(cl[win], axis=1))
-            qc = np.floor((gq - lo_g) / cfg.ray_rad).astype(np.int64)
-            seen = grid[qc[:, 0] * shape[1] + qc[:, 1]]
-            hit = np.isfinite(seen)
-            diff = seen[hit] - rq[hit]  # measured minus model range
-            measured = int(hit.sum())
-            covered = int(np.sum(np.abs(diff) < cfg.on_surface_m))
-            through = int(np.sum(diff > cfg.through_m))
+            diff, hit = self._along_rays(cloud, np.concatenate([q, S]))
+            d_model, d_arm = diff[: len(q)][hit[: len(q)]], diff[len(q):][hit[len(q):]]
+            measured = len(d_model)
+            covered = int(np.sum(np.abs(d_model) < cfg.on_surface_m))
+            through = int(np.sum(d_model > cfg.through_m))
+            arm_measured, arm_through = len(d_arm), int(np.sum(d_arm > cfg.through_m))
         coverage = covered / max(measured, 1)
         seen_through = through / max(measured, 1)
         # Observed points in the rigid part's box (above the floor) that lie on the model.
@@ -329,15 +329,19 @@ class PoseFitter:
         inbox = (local >= lo).all(axis=1) & (local <= hi).all(axis=1)
         if inbox.sum() > 0:
             model_tree = cKDTree(Pw)
-            d_in, _ = model_tree.query(near[inbox], distance_upper_bound=cfg.on_surface_m)
+            d_in, idx = model_tree.query(near[inbox], distance_upper_bound=cfg.on_surface_m)
             on = np.isfinite(d_in)
             inlier_frac = float(on.mean())
-            rmse = float(np.sqrt(np.mean(d_in[on] ** 2))) if on.any() else float("inf")
+            # The residual along the surface normal: the distance to the nearest *sample*
+            # would add up to half the sample spacing to a perfect fit.
+            Nw = N @ T[:3, :3].T
+            r = np.einsum("ij,ij->i", Nw[idx[on]], near[inbox][on] - Pw[idx[on]])
+            rmse = float(np.sqrt(np.mean(r**2))) if on.any() else float("inf")
         else:
             inlier_frac, rmse = 0.0, float("inf")
         arm = None
-        if joints is None and self.arm_region is not None:
-            arm = self._arm_count(near, T)
+        if shoulder:
+            arm = arm_measured - arm_through  # shoulder rays not seen through
         n_vis = int(vis.sum())
         if n_vis < cfg.min_visible or measured < cfg.min_visible:
             reasons.append(f"too little of the robot in view ({measured} rays)")
@@ -349,8 +353,10 @@ class PoseFitter:
             reasons.append(f"rmse {rmse:.3f} > {cfg.max_rmse_m}")
         if seen_through > cfg.max_seen_through:
             reasons.append(f"seen through {seen_through:.2f} > {cfg.max_seen_through}")
-        if arm is not None and arm < cfg.min_arm_points:
-            reasons.append(f"nothing above the arm's mount ({arm} points)")
+        if shoulder and arm_measured >= cfg.min_arm_points and \
+                arm_through > cfg.max_arm_through * arm_measured:
+            reasons.append(f"nothing above the arm's mount ({arm_through} of {arm_measured} "
+                           "rays seen through it)")
         # Covariance: residual variance over the information, inflated for correlated errors.
         sigma2 = max(rmse if np.isfinite(rmse) else cfg.max_rmse_m, 0.003) ** 2
         try:
@@ -360,6 +366,36 @@ class PoseFitter:
         return PoseFit(T_upright_base=T, cov=cov, rmse_m=rmse if np.isfinite(rmse) else 1.0,
                        inlier_frac=inlier_frac, coverage=coverage, seen_through=seen_through,
                        visible=n_vis, arm_points=arm, verified=not reasons, reasons=reasons)
+
+    def _along_rays(self, cloud: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For points q (M,3, upright): measured minus model range along each one's ray (M,),
+        and whether that ray has a measurement (M,) bool."""
+        cfg = self.cfg
+        rq = np.linalg.norm(q, axis=1)
+        dq = q / rq[:, None]
+        axis = dq.mean(axis=0)
+        axis /= np.linalg.norm(axis)
+        e1 = np.cross(axis, [0.0, 0.0, 1.0])
+        e1 /= max(np.linalg.norm(e1), 1e-9)
+        e2 = np.cross(axis, e1)
+        B = np.stack([e1, e2, axis], axis=1)  # upright -> (e1, e2, axis) coordinates
+        gq = dq @ B
+        gq = gq[:, :2] / gq[:, 2:3]
+        lo_g = gq.min(axis=0) - 2 * cfg.ray_rad
+        hi_g = gq.max(axis=0) + 2 * cfg.ray_rad
+        gc = cloud @ B
+        front = gc[:, 2] > 1e-6
+        gc, cl = gc[front], cloud[front]
+        uv = gc[:, :2] / gc[:, 2:3]
+        win = (uv >= lo_g).all(axis=1) & (uv <= hi_g).all(axis=1)
+        shape = np.ceil((hi_g - lo_g) / cfg.ray_rad).astype(np.int64) + 1
+        grid = np.full(int(shape[0] * shape[1]), np.inf)
+        cell = np.floor((uv[win] - lo_g) / cfg.ray_rad).astype(np.int64)
+        np.minimum.at(grid, cell[:, 0] * shape[1] + cell[:, 1], np.linalg.norm(cl[win], axis=1))
+        qc = np.floor((gq - lo_g) / cfg.ray_rad).astype(np.int64)
+        seen = grid[qc[:, 0] * shape[1] + qc[:, 1]]
+        hit = np.isfinite(seen)
+        return np.where(hit, seen - rq, 0.0), hit
 
     def _fail(self, T: np.ndarray, why: str) -> PoseFit:
         return PoseFit(T_upright_base=T, cov=np.eye(4), rmse_m=1.0, inlier_frac=0.0,

@@ -324,8 +324,15 @@ def eval_(
     limit: Annotated[int | None, typer.Option(min=1, help="Only the first N frames.")] = None,
     threads: Annotated[int | None, typer.Option(min=1, help="Torch threads (default: all "
                                                             "cores).")] = None,
+    verify: Annotated[bool, typer.Option(help="Also refine and verify each detection against "
+                                              "the robot's geometric model, as the server "
+                                              "does, and report both side by side.")] = True,
+    joints: Annotated[bool, typer.Option(help="Give the fit the arm's joint positions the "
+                                              "frames record (what a client sends as "
+                                              "joints).")] = False,
 ) -> None:
-    """Score the detector: AP@0.25/0.5, recall, pose and heading errors, latency."""
+    """Score the detector, alone and after refinement + verification: AP@0.25/0.5, recall,
+    pose and heading errors, heading flips, false positives raw and verified, latency."""
     _dataset(data, "--data")
     _new_file(json_out, "--json")
     _checkpoint(checkpoint)
@@ -333,19 +340,32 @@ def eval_(
 
     from rich.progress import Progress
 
-    from robocal.model.evaluate import evaluate, write_json
+    from robocal.model.evaluate import evaluate, evaluate_fit, write_fit_json, write_json
 
     if threads:
         import torch
 
         torch.set_num_threads(threads)
+    context = {"data": str(data), "checkpoint": str(checkpoint or "default")}
     with Progress() as bar:
         task = bar.add_task("evaluating", total=limit or len(list((data / "frames").glob("*"))))
-        m = evaluate(data, checkpoint, device=dev, min_points=min_points, limit=limit,
-                     progress=lambda n: bar.advance(task, n))
-    typer.echo(m.table())
-    if json_out:
-        write_json(m, json_out, data=str(data), checkpoint=str(checkpoint or "default"))
+        advance = lambda n: bar.advance(task, n)  # noqa: E731
+        if verify:
+            ev = evaluate_fit(data, checkpoint, device=dev, min_points=min_points, limit=limit,
+                              progress=advance, joints=joints)
+        else:
+            m = evaluate(data, checkpoint, device=dev, min_points=min_points, limit=limit,
+                         progress=advance)
+    if verify:
+        typer.echo(ev.detector.table())
+        typer.echo("")
+        typer.echo(ev.table())
+        if json_out:
+            write_fit_json(ev, json_out, **context)
+    else:
+        typer.echo(m.table())
+        if json_out:
+            write_json(m, json_out, **context)
 
 
 @app.command()

@@ -1,0 +1,170 @@
+"""The robot's geometric model, refinement and verification (model/robot_model.py,
+model/refine.py), against rendered ground truth; and through a real server, the fused status.
+
+Every check is a round trip against the truth the renderer knows: the model placed at the true
+pose explains the rendered depth; perturbed or flipped starts come back to the truth; look-alikes
+(a robot-sized cabinet, a Husky without its arm, other robots) and empty rooms never verify; a
+robot session locks and a robot-free one never leaves ``searching``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+from robocal.model.dataset import Dataset
+from robocal.model.detector import Detector
+from robocal.model.profiles import load_profile
+from robocal.model.refine import PoseFitter
+from robocal.model.robot_model import build_robot_model, load_robot_model
+from robocal.model.synth import SynthConfig, generate
+from robocal.server.settings import Settings
+
+from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle, yaw_of
+from tests.test_server_helpers import Client, frame_msg, live_server
+
+
+@pytest.fixture(scope="module")
+def profile():
+    return load_profile()
+
+
+@pytest.fixture(scope="module")
+def fitter(profile) -> PoseFitter:
+    return PoseFitter(load_robot_model(profile), box_min=profile.box_min,
+                      box_max=profile.box_max)
+
+
+@pytest.fixture(scope="module")
+def arm_moving(tmp_path_factory: pytest.TempPathFactory) -> Dataset:
+    """Clean frames (no sensor artefacts) of the robot with its arm moving: geometry alone."""
+    out = tmp_path_factory.mktemp("verify") / "arm"
+    generate(out, 8, seed=31, cfg=SynthConfig(arm="random", artefacts=False, p_robot_absent=0.0,
+                                              p_look_away=0.0, p_partial=0.0,
+                                              frames_per_sequence=4))
+    return Dataset(out)
+
+
+@pytest.fixture(scope="module")
+def decoys(tmp_path_factory: pytest.TempPathFactory) -> Dataset:
+    """Robot-free rooms, each with a look-alike where the robot would stand."""
+    out = tmp_path_factory.mktemp("verify") / "decoys"
+    generate(out, 12, seed=32, cfg=SynthConfig(p_robot_absent=1.0, p_decoy=1.0,
+                                               frames_per_sequence=2))
+    return Dataset(out)
+
+
+def truth_upright(ds: Dataset, fid: str) -> tuple[np.ndarray, np.ndarray, dict]:
+    label = ds.label(fid)
+    s = ds.sample(fid, label=label)
+    return s.points, inv_T(s.T_world_upright) @ label.robots[0].T_world_base, \
+        label.extra["joints"]
+
+
+def test_model_matches_the_profile_box_and_cache(profile) -> None:
+    rm = load_robot_model(profile)
+    P, _, moving = rm.surface(None, include_moving=True)
+    # ROBOT.md's box was measured from the rendered meshes in the transport pose.
+    np.testing.assert_allclose(P.min(axis=0), profile.box_min, atol=0.015)
+    np.testing.assert_allclose(P.max(axis=0), profile.box_max, atol=0.015)
+    assert 0 < moving.sum() < len(P)  # the arm moves, the Husky does not
+    assert set(rm.joint_names()) == {f"lbr_iiwa_joint_{i}" for i in range(1, 8)}
+    # The shipped cache is what building gives.
+    fresh = build_robot_model(profile)
+    Pf, _, _ = fresh.surface(None, include_moving=True)
+    assert abs(len(Pf) - len(P)) < 0.02 * len(P)
+    with pytest.raises(ValueError, match="no value"):
+        rm.surface({"lbr_iiwa_joint_1": 0.0})  # joints given must be complete
+
+
+def test_model_at_the_truth_explains_the_depth(arm_moving: Dataset, fitter: PoseFitter) -> None:
+    """Model (arm posed by the rendered joints) at the true pose: on the measured surface."""
+    for fid in arm_moving.ids:
+        pts, T_true, joints = truth_upright(arm_moving, fid)
+        fit = fitter._verify(pts, fitter._crop(pts, T_true), None, *fitter._model(joints)[0],
+                             T_true, joints, np.eye(4))
+        assert fit.coverage > 0.75 and fit.inlier_frac > 0.9 and fit.rmse_m < 0.006, fid
+        assert fit.seen_through < 0.05 and fit.verified, fit.reasons
+
+
+@pytest.mark.parametrize("joints_sent", [False, True])
+def test_refinement_recovers_the_truth(arm_moving: Dataset, fitter: PoseFitter,
+                                       joints_sent: bool) -> None:
+    """From starts 15 cm and 25 degrees off, and from the heading turned round."""
+    rng = np.random.default_rng(0)
+    for fid in arm_moving.ids:
+        pts, T_true, joints = truth_upright(arm_moving, fid)
+        for flip in (0.0, np.pi):
+            d = rng.normal(size=2)
+            d = 0.15 * d / np.linalg.norm(d)
+            T0 = make_T(rot_z(yaw_of(T_true[:3, :3]) + np.radians(25) + flip),
+                        T_true[:3, 3] + [d[0], d[1], 0.0])
+            fit = fitter.fit(pts, T0, joints if joints_sent else None)
+            err = np.linalg.norm(fit.T_upright_base[:3, 3] - T_true[:3, 3])
+            yaw = abs(wrap_angle(yaw_of(fit.T_upright_base[:3, :3]) - yaw_of(T_true[:3, :3])))
+            assert err < 0.01 and np.degrees(yaw) < 0.7 and fit.verified, (fid, flip, err)
+            # The uncertainty is a proper covariance and small for a good fit.
+            assert np.all(np.linalg.eigvalsh(fit.cov) > 0) and fit.cov[0, 0] < 0.01**2
+
+
+def test_look_alikes_and_empty_rooms_never_verify(decoys: Dataset, fitter: PoseFitter) -> None:
+    det = Detector.load()
+    tried = 0
+    for fid in decoys.ids:
+        s = decoys.sample(fid)
+        for d in det.detect(s.points)[:3]:
+            fit = fitter.fit(s.points, d.T_upright_base)
+            assert not fit.verified, (fid, d.score, fit.fit_dict)
+            tried += 1
+    assert tried >= 5  # the detector did fire on the decoys: the test tested something
+
+
+def test_a_robot_session_locks_and_a_robot_free_one_keeps_searching(
+        arm_moving: Dataset, decoys: Dataset) -> None:
+    """Through a real server and websocket: the fused status per PROTOCOL.md."""
+
+    async def stream(ds: Dataset, ids: list[str]) -> list[dict]:
+        c = await Client.open(srv.ws)
+        await c.hello(sensor={"preset": "hl2_longthrow"}, world_up=[0, 1, 0])
+        out = []
+        for k, fid in enumerate(ids):
+            await c.send(frame_msg(ds.frame(fid), seq=k))
+            out.append(await c.recv(timeout=60))
+        await c.close()
+        return out
+
+    settings = Settings(device="cpu", lock_min_frames=4, search_min_frames=2)
+    with live_server(settings) as srv:
+        seq = [f for f in arm_moving.ids if arm_moving.frame(f).sequence
+               == arm_moving.frame(arm_moving.ids[0]).sequence]
+        # The same sequence twice over: one headset session, the robot in view throughout.
+        robot = asyncio.run(stream(arm_moving, seq * 5))
+        empty = asyncio.run(stream(decoys, decoys.ids))
+    status = [r["calibration"]["fused"]["status"] for r in robot]
+    assert status[0] == "searching" and status[-1] == "locked"
+    last = robot[-1]["calibration"]["fused"]
+    truth = arm_moving.label(seq[0]).extra["truth"]
+    T_err = np.asarray(last["T_map_world"]).reshape(4, 4) @ inv_T(
+        np.asarray(truth["T_map_world"]).reshape(4, 4))
+    assert np.linalg.norm(T_err[:3, 3]) < 0.3 and last["sigma_t_m"] < 0.05
+    for r in empty:
+        assert not any(d["verified"] for d in r["detections"])
+        assert r["calibration"]["fused"]["status"] == "searching"
+        assert r["calibration"]["fused"].get("T_map_world") is None
+
+
+def test_profile_of_ones_own_robot_gets_its_model(tmp_path: Path, profile) -> None:
+    """A profile JSON elsewhere: its model is built on first use and cached beside it."""
+    own = tmp_path / "my_robot.json"
+    d = profile.to_dict()
+    d["name"] = "my_robot"
+    d["parts"] = d["parts"][:1]  # the Husky alone
+    import json
+
+    own.write_text(json.dumps(d))
+    rm = load_robot_model(load_profile(str(own)))
+    assert (tmp_path / "my_robot.model.npz").exists() and rm.joint_names() == []
+    P, _, _ = rm.surface(None)
+    assert P[:, 2].max() < 0.6  # no arm
