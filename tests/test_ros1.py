@@ -34,6 +34,8 @@ from robocal.relay.ros1 import Ros1Link, T_from_xyz_quat, T_to_xyz_quat, Traject
 SPEED = 0.5             # m/s
 RADIUS = 2.0            # m: the robot drives an arc
 JOINTS = [f"lbr_iiwa_joint_{i}" for i in range(1, 8)]
+# rospy 1.15 (Debian) still calls Condition.notifyAll
+pytestmark = pytest.mark.filterwarnings("ignore:notifyAll:DeprecationWarning")
 
 
 def require_ros() -> None:
