@@ -71,18 +71,20 @@ class StandInScene:
         return self.frames[k].t + self.robot_epoch_s
 
     def feed(self, robot: TrajectoryRobot, reports: bool = True,
-             gaps: list[tuple[float, float]] = ()) -> int:
+             gaps: tuple[tuple[float, float], ...] = (), margin_s: float = 0.0,
+             rate_hz: float = 15.0) -> int:
         """Give ``robot`` the robot's poses on the robot clock: the scenario's localisation
-        reports (noisy, 15 Hz) or, ``reports=False``, the truth at 15 Hz. Samples whose
+        reports (noisy, 15 Hz) or, ``reports=False``, the truth at ``rate_hz`` from
+        ``margin_s`` before the first frame to as long after the last. Samples whose
         scenario time falls in one of ``gaps`` are left out (localisation lost)."""
         sc = self.scenario
         loc = sc.localisation
         if reports:
             samples = [(r.stamp, r.T_map_base) for r in loc.reports]
         else:
-            n = int((loc.end - loc.start) * 15) + 4
-            samples = [(loc.start + (k - 2) / 15, sc.robot.pose(loc.start + (k - 2) / 15))
-                       for k in range(n)]
+            start, end = loc.start - margin_s, loc.end + margin_s
+            times = start + np.arange(int((end - start) * rate_hz) + 1) / rate_hz
+            samples = [(float(t), sc.robot.pose(float(t))) for t in times]
         n_added = 0
         for stamp, T in samples:
             if any(a <= stamp <= b for a, b in gaps):
@@ -129,6 +131,7 @@ class StandIn:
     T_camera_rig: np.ndarray = field(default_factory=default_T_camera_rig)
     unlocated: frozenset[int] = frozenset()  # frame indices served with an all-zero pose
     payload_kind: str = hl2ss.PAYLOAD_PNG
+    loop: bool = False                      # after the last frame start over, time going on
     host: str = "127.0.0.1"
     port: int = 0                           # 0: any free port (then fixed across pause)
     rc_port: int = 0
@@ -157,16 +160,19 @@ class StandIn:
             undistort_map=np.dstack([cols, rows]), intrinsics=k)
 
     def qpc(self, k: int) -> int:
+        n = len(self.scene.frames)
+        lap_s = (self.scene.frames[-1].t - self.scene.frames[0].t) * n / max(1, n - 1)
         return HeadsetClock(self.utc_offset_ticks).to_qpc(
-            self.scene.t_robot(k) - self.clock_offset_s)
+            self.scene.t_robot(k % n) + (k // n) * lap_s - self.clock_offset_s)
 
     def packet(self, k: int) -> hl2ss.Packet:
-        """Frame k as hl2ss sends it."""
+        """Frame k as hl2ss sends it (k past the last: the frames again, ``loop``)."""
+        ts = self.qpc(k)
+        k %= len(self.scene.frames)
         f = self.scene.frames[k]
         depth = np.round(f.depth.astype(np.float64) * (self.scale / 1000.0))
         depth = np.clip(depth, 0, 65535).astype(np.uint16)
         ab = np.clip(depth // 4 + 100, 0, 65535).astype(np.uint16) * (depth > 0)
-        ts = self.qpc(k)
         payload = hl2ss.encode_longthrow(depth, ab, sensor_ticks=ts - 12345,
                                          kind=self.payload_kind)
         if k in self.unlocated:
@@ -248,7 +254,7 @@ class StandIn:
         while not self._stop.is_set():
             with self._lock:
                 k = self.sent
-                if k >= len(self.scene.frames):
+                if k >= len(self.scene.frames) and not self.loop:
                     break
                 self.sent += 1
             p = self.packet(k)
