@@ -18,7 +18,7 @@ import contextlib
 from collections.abc import AsyncIterator
 
 from fastapi import FastAPI
-from robocal.server import health, predict, stream
+from robocal.server import health, predict, session_http, stream
 from robocal.server.http_io import install_error_handlers
 from robocal.server.openapi import install_openapi
 from robocal.server.runtime import Runtime
@@ -51,6 +51,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(predict.router)
     app.include_router(stream.router)
+    app.include_router(session_http.router)
     install_error_handlers(app)
     install_openapi(app)
     return app

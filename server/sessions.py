@@ -16,6 +16,8 @@ from typing import Protocol
 
 from robocal.server.metrics import Metrics
 
+ENDED_KEPT = 64  # ended sessions whose last calibration can still be fetched
+
 
 class DrainableSession(Protocol):
     """What the registry needs of an open session (server/stream.py's StreamSession)."""
@@ -32,6 +34,9 @@ class SessionRegistry:
         self._sessions: dict[str, DrainableSession | None] = {}
         self.draining = False
         self._predicts = 0  # /v1/predict requests in flight
+        # The calibrations of sessions that ended, newest last, for
+        # GET /v1/sessions/{id}/calibration (only the calibration is kept, not the session).
+        self._ended: dict[str, object] = {}
 
     # -- stream sessions ----------------------------------------------------------------------
 
@@ -59,8 +64,20 @@ class SessionRegistry:
         try:
             yield
         finally:
-            self._sessions.pop(session_id, None)
+            ended = self._sessions.pop(session_id, None)
             self.metrics.open_sessions.set(len(self._sessions))
+            if getattr(ended, "cal", None) is not None:
+                self._ended[session_id] = ended.cal  # type: ignore[union-attr]
+                while len(self._ended) > ENDED_KEPT:
+                    self._ended.pop(next(iter(self._ended)))
+
+    def calibration_of(self, session_id: str) -> object | None:
+        """The SessionCalibration of an open session past its handshake, or of one of the
+        last ENDED_KEPT that ended; None for any other id."""
+        session = self._sessions.get(session_id)
+        if session is not None:
+            return getattr(session, "cal", None)
+        return self._ended.get(session_id)
 
     def admit(self, session_id: str, session: DrainableSession) -> None:
         """The session in a slot finished its handshake: it is drained on shutdown."""

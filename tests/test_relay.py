@@ -155,6 +155,31 @@ def test_relay_stale_robot_poses_are_counted_not_calibrated(scene, server) -> No
     # The server fused only frames that carried a robot pose.
     assert stats.last_fused is not None
     assert stats.last_fused["frames"] <= 30 - stats.stale
+    _check_calibration_route(server, stats)
+
+
+def _check_calibration_route(server, stats) -> None:  # noqa: ANN001
+    """GET /v1/sessions/{id}/calibration: the session's last fused calibration (it ended)."""
+    import httpx
+    import msgpack
+
+    url = f"{server.http}/v1/sessions/{stats.session}/calibration"
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    r = httpx.get(url, headers=auth)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["status"] == stats.last_fused["status"]
+    assert body["frames"] == stats.last_fused["frames"]
+    if body.get("T_map_world") is not None:
+        np.testing.assert_allclose(body["T_map_world"], stats.last_fused["T_map_world"])
+    r = httpx.get(url, headers={**auth, "Accept": "application/msgpack"})
+    assert r.headers["content-type"].startswith("application/msgpack")
+    assert msgpack.unpackb(r.content)["status"] == body["status"]
+    assert httpx.get(url, params={"token": TOKEN}).status_code == 200
+    r = httpx.get(url, headers={"Authorization": "Bearer wrong"})
+    assert r.status_code == 401 and r.json()["code"] == "unauthorized"
+    r = httpx.get(f"{server.http}/v1/sessions/nosuchsession/calibration", headers=auth)
+    assert r.status_code == 404 and r.json()["code"] == "not_found"
 
 
 class _PortServer(LiveServer):

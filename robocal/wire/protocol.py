@@ -28,6 +28,7 @@ class ErrorCode(StrEnum):
     overloaded = "overloaded"
     not_ready = "not_ready"
     internal = "internal"
+    not_found = "not_found"     # added to v1 (HTTP only): GET /v1/sessions/{id}/calibration
 
 
 HTTP_STATUS: dict[ErrorCode, int] = {
@@ -38,6 +39,7 @@ HTTP_STATUS: dict[ErrorCode, int] = {
     ErrorCode.overloaded: 503,
     ErrorCode.not_ready: 503,
     ErrorCode.internal: 500,
+    ErrorCode.not_found: 404,
 }
 
 
