@@ -541,6 +541,74 @@ def sim(
     raise typer.Exit(run_sim(opts, _console()))
 
 
+class RobotKind(StrEnum):
+    ros1 = "ros1"
+    none = "none"
+
+
+@app.command()
+def relay(
+    hl2ss: Annotated[str, typer.Option(help="The HoloLens running the hl2ss app (host or IP).",
+                                       envvar="ROBOCAL_HL2SS_HOST", show_envvar=True)],
+    url: Annotated[str, typer.Option(help=URL_HELP, envvar="ROBOCAL_URL", show_envvar=True)],
+    token: Annotated[str | None, typer.Option(help="Bearer token, if the server wants one.",
+                                              envvar="ROBOCAL_TOKEN", show_envvar=True)] = None,
+    robot: Annotated[RobotKind, typer.Option(help="Where T_map_base comes from and the "
+                                                  "calibration goes: ros1 (tf) or none.")]
+    = RobotKind.ros1,
+    clock_offset: Annotated[float, typer.Option(
+        help="Seconds the robot's clock is ahead of the headset's UTC (0 when both are "
+             "NTP-synced).", envvar="ROBOCAL_CLOCK_OFFSET_S", show_envvar=True)] = 0.0,
+    max_wait: Annotated[float, typer.Option(min=0.0, help="Seconds to wait for the robot's "
+                                                          "pose after a frame's time.")] = 0.3,
+    hl2ss_port: Annotated[int, typer.Option(min=1, max=65535, help="hl2ss long-throw port.")]
+    = 3805,
+    rc_port: Annotated[int, typer.Option(min=1, max=65535, help="hl2ss remote-configuration "
+                                                                "port (UTC offset).")] = 3809,
+    codec: Annotated[Codec, typer.Option(help="Depth codec towards the server.")] = Codec.rvl,
+    frames: Annotated[int | None, typer.Option(min=1, help="Stop after this many headset "
+                                                           "frames (default: run on).")] = None,
+    map_frame: Annotated[str, typer.Option(help="ros1: the map frame.")] = "map",
+    base_frame: Annotated[str, typer.Option(help="ros1: the robot's base frame.")]
+    = "base_footprint",
+    world_frame: Annotated[str, typer.Option(help="ros1: the tf child frame published for "
+                                                  "the headset's world.")] = "hololens_world",
+) -> None:
+    """Relay a HoloLens 2 (hl2ss long-throw depth + pose) to a server, with the robot's pose
+    from ROS tf at each frame's time; publish the fused calibration back as a tf."""
+    _ws_url(url)
+    if codec.value == "points":
+        raise UsageError("--codec points: the relay sends depth; choose a depth codec")
+
+    from robocal.relay.relay import Relay, RelayConfig
+
+    link = None
+    if robot is RobotKind.ros1:
+        from robocal.relay.ros1 import Ros1Link
+
+        with _refused(OSError):
+            link = Ros1Link(map_frame=map_frame, base_frame=base_frame, world_frame=world_frame)
+    cfg = RelayConfig(hl2ss_host=hl2ss, hl2ss_port=hl2ss_port, rc_port=rc_port,
+                      server_url=url, token=token, codec=codec.value,
+                      clock_offset_s=clock_offset, max_wait_s=max_wait, max_frames=frames)
+    tty = sys.stderr.isatty()
+
+    def show(stats) -> None:  # noqa: ANN001
+        line = f"session {stats.session or '-'}  {stats.line()}"
+        typer.echo(("\r" + line + "\x1b[K") if tty else line, err=True, nl=not tty)
+
+    r = Relay(cfg, link, on_status=show)
+    try:
+        r.run()
+    except KeyboardInterrupt:
+        r.stop()
+    finally:
+        if tty:
+            typer.echo("", err=True)
+        if link is not None:
+            link.close()
+
+
 @app.command()
 def load(
     url: Annotated[str, typer.Option(help=URL_HELP)],

@@ -261,3 +261,17 @@ def test_relay_survives_headset_and_server_going_away(scene, tmp_path) -> None:
         standin.stop()
         srv.stop()
     assert not th.is_alive()
+
+
+def test_relay_command_line(scene, server) -> None:
+    from typer.testing import CliRunner
+
+    from robocal.cli import app
+
+    with StandIn(scene, rate_hz=25.0) as s:
+        r = CliRunner().invoke(app, ["relay", "--hl2ss", "127.0.0.1", "--hl2ss-port",
+                                     str(s.port), "--rc-port", str(s.rc_port), "--url",
+                                     server.ws, "--token", TOKEN, "--robot", "none",
+                                     "--frames", "4"])
+    assert r.exit_code == 0, r.output
+    assert "in 4  out 4" in r.output and "session " in r.output

@@ -66,6 +66,7 @@ class RelayStats:
     last_status: str = "-"
     last_pose_age_s: float | None = None
     session: str | None = None
+    last_error: str | None = None   # why the last (re)connect failed
     last_fused: dict | None = None
     stale_seqs: list[int] = field(default_factory=list)
 
@@ -74,7 +75,8 @@ class RelayStats:
         return (f"in {self.frames_in}  out {self.frames_out}  stale {self.stale}  "
                 f"unlocated {self.unlocated}  results {self.results}  errors {self.errors}  "
                 f"status {self.last_status}  pose age {age}  reconnects headset "
-                f"{self.headset_reconnects} server {self.server_reconnects}")
+                f"{self.headset_reconnects} server {self.server_reconnects}"
+                + (f"  last error: {self.last_error}" if self.last_error else ""))
 
 
 class Backoff:
@@ -112,7 +114,9 @@ class _ServerLink:
                     continue
                 self.relay._on_message(msg)
                 if isinstance(msg, Result | Error):
-                    self.answered.release()
+                    # A result also accounts for the frames the server replaced (latest
+                    # wins): those are never answered.
+                    self.answered.release(1 + (msg.dropped if isinstance(msg, Result) else 0))
         except Exception:  # noqa: BLE001 - any end of the connection
             pass
         finally:
@@ -268,10 +272,13 @@ class Relay:
             return True
         try:
             connect()
-        except Exception:  # noqa: BLE001 - unreachable, refused, broken: try again later
+        except Exception as e:  # noqa: BLE001 - unreachable, refused, broken: try again later
+            self.stats.last_error = f"{type(e).__name__}: {e}"[:160]
+            self._status()
             self.stop_event.wait(backoff.next())
             return False
         backoff.reset()
+        self.stats.last_error = None
         return True
 
     def run(self) -> RelayStats:
