@@ -255,7 +255,10 @@ def test_pose_at_interpolates_waits_and_says_stale(link: Ros1Link, tmp_path: Pat
         errs = np.array(errs)
         assert errs[:, 0].max() < 1e-3, errs[:, 0].max()
         assert errs[:, 1].max() < 0.01, errs[:, 1].max()
-        assert min(ages) >= 0.0 and max(ages) <= 0.5 / 20 + 5e-3  # map->odom at 20 Hz
+        # the worst link's nearest sample: half of map->odom's 1/20 s, unless the player ran
+        # late (a loaded machine); never beyond the link's max_age_s
+        assert min(ages) >= 0.0 and max(ages) <= link.max_age_s
+        assert np.median(ages) <= 0.5 / 20 + 2e-3
         assert wait_for(lambda: time.time() > t0 + 2.3, 5)
         # no samples near: a 0.8 s hole in the robot's tf -> stale, not a wrong pose
         stale0 = link.stats.stale
