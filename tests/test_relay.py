@@ -78,20 +78,11 @@ def test_headset_clock():
 
 from robocal.relay.relay import Relay, RelayConfig, fused_T  # noqa: E402
 from robocal.relay.standin import StandIn, render_scene  # noqa: E402
+from robocal.relay.standin import calibration_error as _errors  # noqa: E402
 from tests.test_server_helpers import LiveServer, live_server  # noqa: E402
 
 TOKEN = "relay-token"
 OFFSET_S = 4.0          # the headset's clock is 4 s behind the robot's
-
-
-def _errors(T: np.ndarray | None, truth: np.ndarray) -> tuple[float, float]:
-    """(translation m, rotation deg) of a T_map_world against the truth; inf if none."""
-    if T is None:
-        return float("inf"), float("inf")
-    from robocal.geometry.transforms import rotation_angle_deg
-
-    D = np.linalg.inv(truth) @ T
-    return float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D[:3, :3])
 
 
 @pytest.fixture(scope="module")

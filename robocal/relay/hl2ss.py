@@ -310,32 +310,30 @@ class LongThrowClient:
         self.close()
 
 
-def download_calibration(host: str, port: int = PORT_RM_DEPTH_LONGTHROW,
-                         timeout: float = 10.0) -> LongThrowCalibration:
-    """Mode 2 on the long-throw port: the LUT, the extrinsics, the scale."""
+def _query(host: str, port: int, timeout: float, request: bytes, n: int, what: str) -> bytes:
+    """One request, ``n`` bytes of answer, on a connection of its own."""
     sock = _connect(host, port, timeout)
     try:
-        sock.sendall(CONFIG_MODE.pack(MODE_CALIBRATION))
-        data = _recv_exact(sock, CALIBRATION_FLOATS * 4)
+        sock.sendall(request)
+        return _recv_exact(sock, n)
     except OSError as e:
         if isinstance(e, Hl2ssError):
             raise
-        raise Hl2ssError(f"calibration download: {e}") from e
+        raise Hl2ssError(f"{what}: {e}") from e
     finally:
         sock.close()
-    return unpack_calibration(data)
+
+
+def download_calibration(host: str, port: int = PORT_RM_DEPTH_LONGTHROW,
+                         timeout: float = 10.0) -> LongThrowCalibration:
+    """Mode 2 on the long-throw port: the LUT, the extrinsics, the scale."""
+    return unpack_calibration(_query(host, port, timeout, CONFIG_MODE.pack(MODE_CALIBRATION),
+                                     CALIBRATION_FLOATS * 4, "calibration download"))
 
 
 def get_utc_offset(host: str, port: int = PORT_REMOTE_CONFIGURATION,
                    timeout: float = 10.0) -> int:
     """The headset's QPC-to-UTC (FILETIME) offset, 100 ns ticks."""
-    sock = _connect(host, port, timeout)
-    try:
-        sock.sendall(RC_GET_UTC_OFFSET.pack(RC_GET_UTC_OFFSET_CMD))
-        return RC_UTC_OFFSET.unpack(_recv_exact(sock, RC_UTC_OFFSET.size))[0]
-    except OSError as e:
-        if isinstance(e, Hl2ssError):
-            raise
-        raise Hl2ssError(f"UTC offset query: {e}") from e
-    finally:
-        sock.close()
+    data = _query(host, port, timeout, RC_GET_UTC_OFFSET.pack(RC_GET_UTC_OFFSET_CMD),
+                  RC_UTC_OFFSET.size, "UTC offset query")
+    return RC_UTC_OFFSET.unpack(data)[0]

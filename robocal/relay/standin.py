@@ -42,6 +42,17 @@ ROBOT_EPOCH_S = 1_750_000_000.0     # the robot's clock: Unix time, as ROS time 
 UTC_OFFSET_TICKS = 133_900_000_000_000_000
 
 
+def calibration_error(T_map_world: np.ndarray | None, truth: np.ndarray
+                      ) -> tuple[float, float]:
+    """(translation m, rotation deg) of a T_map_world against the truth; inf for None."""
+    if T_map_world is None:
+        return float("inf"), float("inf")
+    from robocal.geometry.transforms import rotation_angle_deg
+
+    D = inv_T(truth) @ np.asarray(T_map_world, dtype=np.float64)
+    return float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D[:3, :3])
+
+
 def default_T_camera_rig() -> np.ndarray:
     """The long-throw camera relative to the rig node: tilted down, a few cm off (known)."""
     T_rig_camera = make_T(rot_x(math.radians(-18.0)) @ rot_y(math.radians(2.0))
