@@ -25,11 +25,6 @@ import pytest
 from robocal.geometry.transforms import T_from_list, T_to_list, rotation_angle_deg
 from tests.test_ros1 import RosCore, player, ros_master
 
-try:
-    import robocal.relay.relay  # noqa: F401
-except ImportError as e:      # the relay lands in its own commit; until then this cannot run
-    pytest.skip(f"robocal.relay.relay is not there yet ({e})", allow_module_level=True)
-
 pytestmark = [pytest.mark.slow,
               pytest.mark.filterwarnings("ignore:notifyAll:DeprecationWarning")]
 
