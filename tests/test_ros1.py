@@ -268,9 +268,10 @@ def test_pose_at_interpolates_waits_and_says_stale(link: Ros1Link, tmp_path: Pat
         assert link.pose_at(t0 - 5.0, max_wait_s=0.3) is None    # before the first sample
         t_future = time.time() + 30.0                             # after the last one
         assert link.pose_at(t_future, max_wait_s=0.3) is None
+        assert link.pose_at(0.0, max_wait_s=0.3) is None          # not "the latest"
         elapsed = time.monotonic() - t_start
         assert elapsed < 4 * 0.3 + 0.8, elapsed                    # each wait bounded
-        assert link.stats.stale == stale0 + 4
+        assert link.stats.stale == stale0 + 5
         assert link.pose_at(t0 + 2.1, max_wait_s=0.5) is not None  # samples again after
         # joint_states: per joint, the latest message at or before t (50 Hz)
         j = link.joints_at(t0 + 0.8)
@@ -337,12 +338,15 @@ def test_publish_calibration_tf_only_when_locked_status_always(link: Ros1Link):
         # the lock lost: the tf is no longer re-sent and goes stale
         link.publish_calibration(T, "converging", 0.05, 2.0)
         time.sleep(0.4)
+        sent = link.stats.tf_sent
         last = buf.lookup_transform("map", "hololens_world", rospy.Time(0)).header.stamp
         time.sleep(0.6)
         assert buf.lookup_transform("map", "hololens_world", rospy.Time(0)).header.stamp == last
         assert not buf.can_transform("map", "hololens_world", rospy.Time.now())
         link.close()
         assert wait_for(lambda: ours(DiagnosticStatus.STALE), 5)
+        link.publish_calibration(T, "locked", 0.004, 0.1)         # after close: ignored
+        assert link.stats.tf_sent == sent
     finally:
         sub.unregister()
         listener.unregister()

@@ -324,6 +324,9 @@ class Ros1Link:
 
     def pose_at(self, t_robot: float, max_wait_s: float = 0.0) -> RobotPose | None:
         rospy, tf2 = self._rospy, self._tf2
+        if not t_robot > 0:                 # rospy.Time(0) would mean "the latest"
+            self.stats.stale += 1
+            return None
         try:
             tf = self.buffer.lookup_transform(self.map_frame, self.base_frame,
                                               rospy.Time.from_sec(t_robot),
@@ -370,6 +373,8 @@ class Ros1Link:
 
     def publish_calibration(self, T_map_world: np.ndarray | None, status: str,
                             sigma_t_m: float, sigma_yaw_deg: float) -> None:
+        if self._stop.is_set():             # closed: an answer that came in late
+            return
         T = None if T_map_world is None else np.asarray(T_map_world, np.float64).reshape(4, 4)
         cal = _Calibration(T, str(status), float(sigma_t_m), float(sigma_yaw_deg))
         with self._cal_lock:
