@@ -38,6 +38,7 @@ class Capture:
     points: np.ndarray | None = None  # (N,3) float32, camera frame (recorded point clouds)
     truth: Truth | None = None  # None: a recording without ground truth
     sequence: str = ""  # a new sequence is a new headset session: the calibration restarts
+    joints: dict[str, float] | None = None  # the robot's joint positions, where known
 
 
 class CaptureSource(Protocol):

@@ -81,7 +81,7 @@ class SessionRun:
 
 def encode_frame(frame: Capture, seq: int, codec: str, sensor: Sensor) -> bytes:
     msg = wire.frame(seq, frame.t, frame.T_world_camera, frame.T_map_base, codec,
-                     depth=frame.depth, points=frame.points, sensor=sensor)
+                     depth=frame.depth, points=frame.points, sensor=sensor, joints=frame.joints)
     return wire.pack(msg)
 
 

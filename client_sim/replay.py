@@ -26,8 +26,10 @@ def truth_of(extra: dict) -> Truth | None:
 class DatasetReplay:
     """A CaptureSource over a dataset directory (frames are read as they are asked for)."""
 
-    def __init__(self, root: str | Path, limit: int | None = None) -> None:
+    def __init__(self, root: str | Path, limit: int | None = None,
+                 send_joints: bool = False) -> None:
         self.ds = Dataset(root)
+        self.send_joints = send_joints  # the recorded arm joints go out as frame.joints
         self.sensor = self.ds.sensor
         self.world_up = tuple(float(x) for x in self.ds.world_up)
         self.rate_hz = float(self.sensor.rate_hz)
@@ -47,7 +49,8 @@ class DatasetReplay:
         return Capture(index=i, t=f.t, T_world_camera=f.T_world_camera,
                         T_map_base=f.T_map_base, depth=f.depth, points=f.points,
                         truth=truth_of(label.extra) if label is not None else None,
-                        sequence=f.sequence)
+                        sequence=f.sequence,
+                        joints=label.extra.get("joints") if self.send_joints and label else None)
 
     def next(self, timeout: float | None = None) -> Capture | None:
         if self._next >= self.n_frames:

@@ -67,7 +67,7 @@ def hello(sensor: Sensor | None, world_up: Sequence[float], client: str,
 
 def frame(seq: int, t: float, T_world_camera: np.ndarray, T_map_base: np.ndarray | None,
           codec: str, depth: np.ndarray | None = None, points: np.ndarray | None = None,
-          sensor: Sensor | None = None) -> Frame:
+          sensor: Sensor | None = None, joints: dict[str, float] | None = None) -> Frame:
     """A frame message. ``codec`` "points" turns depth into a raw float32 cloud (needs the
     sensor); recorded clouds always go as points."""
     if depth is not None and codec == POINTS:
@@ -82,7 +82,8 @@ def frame(seq: int, t: float, T_world_camera: np.ndarray, T_map_base: np.ndarray
     else:
         raise ValueError("a frame needs depth or points")
     return Frame(seq=seq, t=t, T_world_camera=T_to_list(T_world_camera),
-                 T_map_base=None if T_map_base is None else T_to_list(T_map_base), **arrays)
+                 T_map_base=None if T_map_base is None else T_to_list(T_map_base),
+                 joints=joints, **arrays)
 
 
 def reset() -> bytes:

@@ -50,6 +50,8 @@ class FitConfig:
     fine_iters: int = 8
     coarse_corr_m: tuple[float, float] = (0.40, 0.05)  # max correspondence, first to last
     fine_corr_m: tuple[float, float] = (0.05, 0.02)
+    converged_m: float = 5e-4  # an increment below these ends the iterations
+    converged_rad: float = 5e-4
     starts: int = 8  # yaw starts: the detector's, its flip, then 45-degree steps between
     good_enough: float = 0.85  # share of the visible surface explained that ends the search
     # verification
@@ -63,7 +65,7 @@ class FitConfig:
     max_rmse_m: float = 0.02
     max_seen_through: float = 0.15
     min_visible: int = 80  # model points the camera can see: fewer, nothing to verify on
-    min_arm_points: int = 15  # shoulder rays measured before the arm's presence is judged
+    min_arm_points: int = 15  # shoulder rays that must be measured (the arm's mount in view)
     max_arm_through: float = 0.5  # share of them seen through: no arm stands there
     cov_scale: float = 25.0  # inflation of the information-matrix covariance (measured)
 
@@ -93,6 +95,22 @@ class PoseFit:
 
 def _pose(x: float, y: float, z: float, yaw: float) -> np.ndarray:
     return make_T(rot_z(yaw), (x, y, z))
+
+
+class _Nearest:
+    """Nearest observed point for each query, within a distance: small_gicp's KD-tree, which
+    measured twice as fast as scipy's cKDTree for these sizes (docs/benchmarks.md)."""
+
+    def __init__(self, points: np.ndarray) -> None:
+        import small_gicp
+
+        self._tree = small_gicp.KdTree(points, num_threads=1)
+
+    def query(self, q: np.ndarray, d_max: float) -> tuple[np.ndarray, np.ndarray]:
+        """-> (indices (M,) int, found (M,) bool: within d_max)."""
+        idx, sq = self._tree.batch_nearest_neighbor_search(q, num_threads=1)
+        idx = np.asarray(idx, dtype=np.int64)
+        return idx, np.asarray(sq) < d_max * d_max
 
 
 class PoseFitter:
@@ -171,18 +189,23 @@ class PoseFitter:
         near = self._crop(cloud, T_upright_base0)
         if len(near) < 10 or len(P) == 0:
             return self._fail(T_upright_base0, "no points near the detection")
-        tree = cKDTree(near)
+        tree = _Nearest(near)
         # Starts: the detector's heading, its flip, and the headings between, 45 degrees
         # apart: a detector off by tens of degrees, or backwards, starts outside the basin.
         starts = [yaw0 + k * np.pi / 4 for k in (0, 4, 1, -1, 2, -2, 3, -3)][: cfg.starts]
-        results = []
-        for k, y in enumerate(starts):
-            results.append(self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]),
-                                     cfg.coarse_iters, cfg.coarse_corr_m))
-            # The detector's heading or its flip explains the surface: no need to look round.
-            if k == 1 and max(r[1] / max(r[3], 1) for r in results) >= cfg.good_enough:
-                break
-        starts = starts[: len(results)]
+        lo, hi = cfg.coarse_corr_m
+        mid = hi + (lo - hi) * 0.6  # where the short first rounds of the other starts end
+        results = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]), cfg.coarse_iters,
+                             (lo, hi)) for y in starts[:2]]
+        # The detector's heading or its flip explains the surface: no need to look round.
+        if max(r[1] / max(r[3], 1) for r in results) < cfg.good_enough and len(starts) > 2:
+            # Successive halving: every other heading a few iterations, the best two on.
+            short = cfg.coarse_iters // 3
+            others = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]), short, (lo, mid))
+                      for y in starts[2:]]
+            for r in sorted(others, key=lambda r: r[1])[-2:]:
+                results.append(self._icp(tree, near, Pc, Nc, r[0], cfg.coarse_iters - short,
+                                         (mid, hi)))
         best = max(range(len(results)), key=lambda i: results[i][1])
         # The Husky alone is nearly symmetric front to back: where the two best headings
         # explain the surface about equally, the one with something above the arm's mount
@@ -226,18 +249,21 @@ class PoseFitter:
         # Bins of equal angle, each wider than the model's sample spacing seen from here: a
         # finer bin would hold a back face's sample alone where the front face's fell beside.
         size = max(cfg.zbuffer_rad, 2.0 * cfg.model_voxel_m / max(float(r.min()), 0.3))
-        key = (np.floor(az / size).astype(np.int64) << 32) \
-            + np.floor(el / size).astype(np.int64)
-        _, inv = np.unique(key, return_inverse=True)
-        nearest = np.full(inv.max() + 1, np.inf)
-        np.minimum.at(nearest, inv, r)
-        return r <= nearest[inv] + cfg.zbuffer_depth_m
+        # A dense grid over the model's angular extent (it subtends well under a radian or
+        # two): cheaper than hashing. Azimuth wraps at +-pi only behind the camera's back.
+        ia = np.floor((az - az.min()) / size).astype(np.int64)
+        ie = np.floor((el - el.min()) / size).astype(np.int64)
+        key = ia * (int(ie.max()) + 1) + ie
+        nearest = np.full(int(key.max()) + 1, np.inf)
+        np.minimum.at(nearest, key, r)
+        return r <= nearest[key] + cfg.zbuffer_depth_m
 
-    def _icp(self, tree: cKDTree, near: np.ndarray, P: np.ndarray, N: np.ndarray,
+    def _icp(self, tree: _Nearest, near: np.ndarray, P: np.ndarray, N: np.ndarray,
              params: np.ndarray, iters: int, corr: tuple[float, float]
              ) -> tuple[np.ndarray, float, np.ndarray, int]:
         """4-DoF robust point-to-plane ICP -> (x, y, z, yaw), score (surface points within
         3 cm), information (4,4), visible model points."""
+        cfg = self.cfg
         params = params.astype(np.float64).copy()
         H = np.zeros((4, 4))
         score = 0.0
@@ -250,8 +276,7 @@ class PoseFitter:
             if it % 3 == 0:
                 vis = self._visible(Pw)
             q, n = Pw[vis], Nw[vis]
-            dist, idx = tree.query(q, distance_upper_bound=d_max)
-            ok = np.isfinite(dist)
+            idx, ok = tree.query(q, d_max)
             if ok.sum() < 6:
                 break
             q, n, o = q[ok], n[ok], near[idx[ok]]
@@ -277,7 +302,7 @@ class PoseFitter:
             explained = float(np.sum(np.abs(r) < 0.03))
             score = 1.5 * explained - 0.5 * float(vis.sum())
             n_vis = int(vis.sum())
-            if np.abs(delta[:3]).max() < 1e-4 and abs(delta[3]) < 1e-4:
+            if np.abs(delta[:3]).max() < cfg.converged_m and abs(delta[3]) < cfg.converged_rad:
                 break
         return params, score, H, n_vis
 
@@ -291,7 +316,7 @@ class PoseFitter:
         m = ((d * d).sum(axis=1) < radius * radius) & (local[:, 2] > z_lo) & (local[:, 2] < z_hi)
         return int(m.sum())
 
-    def _verify(self, cloud: np.ndarray, near: np.ndarray, tree: cKDTree, P: np.ndarray,
+    def _verify(self, cloud: np.ndarray, near: np.ndarray, tree: _Nearest | None, P: np.ndarray,
                 N: np.ndarray, T: np.ndarray, joints: dict[str, float] | None,
                 H: np.ndarray) -> PoseFit:
         cfg = self.cfg
@@ -353,8 +378,12 @@ class PoseFitter:
             reasons.append(f"rmse {rmse:.3f} > {cfg.max_rmse_m}")
         if seen_through > cfg.max_seen_through:
             reasons.append(f"seen through {seen_through:.2f} > {cfg.max_seen_through}")
-        if shoulder and arm_measured >= cfg.min_arm_points and \
-                arm_through > cfg.max_arm_through * arm_measured:
+        if shoulder and arm_measured < cfg.min_arm_points:
+            # The Husky alone is nearly symmetric: with its arm out of view the heading is a
+            # guess, and a backwards robot is never a correct answer (ROBOT.md).
+            reasons.append(f"the arm's mount is not in view ({arm_measured} rays): the "
+                           "heading is ambiguous")
+        elif shoulder and arm_through > cfg.max_arm_through * arm_measured:
             reasons.append(f"nothing above the arm's mount ({arm_through} of {arm_measured} "
                            "rays seen through it)")
         # Covariance: residual variance over the information, inflated for correlated errors.
