@@ -59,6 +59,7 @@ class FusedVerdict(BaseModel):
     inliers: int
     max_cm: float = PASS_AT_ROBOT_M * 100
     max_deg: float = PASS_ANGLE_DEG
+    status: str = "searching"  # the server's fused status (PROTOCOL.md) with that estimate
     passed: bool
 
 
@@ -126,8 +127,9 @@ def fused_verdict(records: Sequence[FrameRecord], max_m: float = PASS_AT_ROBOT_M
     return FusedVerdict(at_robot_cm=e.at_robot_m * 100, worst_at_robot_cm=worst * 100,
                         at_origin_cm=e.at_origin_m * 100, angle_deg=e.angle_deg,
                         frames=last.fused_frames, inliers=last.fused_inliers,
-                        max_cm=max_m * 100, max_deg=max_deg,
-                        passed=worst <= max_m and e.angle_deg <= max_deg)
+                        max_cm=max_m * 100, max_deg=max_deg, status=last.fused_status,
+                        passed=worst <= max_m and e.angle_deg <= max_deg
+                        and last.fused_status == "locked")
 
 
 def summarize(records: Sequence[FrameRecord], *, source: str, codec: str,

@@ -182,5 +182,5 @@ def verdict_text(s: SessionSummary) -> Text:
                     style="yellow")
     word, style = ("PASS", "bold green") if f.passed else ("FAIL", "bold red")
     return Text(f"{word}: fused calibration {f.worst_at_robot_cm:.1f} cm at the robot "
-                f"(limit {f.max_cm:g} cm), {f.angle_deg:.2f} deg (limit {f.max_deg:g} deg)",
-                style=style)
+                f"(limit {f.max_cm:g} cm), {f.angle_deg:.2f} deg (limit {f.max_deg:g} deg), "
+                f"status {f.status}", style=style)

@@ -224,7 +224,9 @@ def write_fit_json(ev: FitEvaluation, path: str | Path, **context) -> None:
     """Both columns of a FitEvaluation, as write_json writes one."""
     from robocal.model.dataset import write_atomic
 
-    doc = {**context, "joints": ev.joints, "detector": _finite(asdict(ev.detector)),
+    # The detector's metrics at the top level, as write_json writes them (earlier files and
+    # their readers stay valid); what verification adds beside them.
+    doc = {**context, **_finite(asdict(ev.detector)), "joints": ev.joints,
            "verified": _finite(asdict(ev.verified)),
            "fit_ms_median": _finite(ev.fit_ms_median), "fit_ms_p90": _finite(ev.fit_ms_p90),
            "fp_verified_frames": ev.fp_verified_frames}
