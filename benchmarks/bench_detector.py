@@ -28,14 +28,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from robocal.geometry.sensors import Sensor
+from robocal.geometry.transforms import inv_T, make_T, rot_x, transform_points
+from robocal.geometry.upright import T_world_upright
 from robocal.model.detector import Detector
 from robocal.model.pointops import numba_threads
 from robocal.model.profiles import load_profile
 from robocal.model.votenet import VoteNet, get_config
-
-from robocal.geometry.sensors import Sensor
-from robocal.geometry.transforms import inv_T, make_T, rot_x, transform_points
-from robocal.geometry.upright import T_world_upright
 
 WORLD_UP = (0.0, 1.0, 0.0)  # HoloLens
 

@@ -82,6 +82,7 @@ def main() -> None:
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
     import numba
+
     from robocal.model import pointops as po
 
     xyz = room_cloud(args.points)

@@ -24,13 +24,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
+
+from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle, yaw_of
 from robocal.model.dataset import Dataset
 from robocal.model.detector import Detector
 from robocal.model.refine import PoseFitter
 from robocal.model.robot_model import load_robot_model
-from scipy.spatial import cKDTree
-
-from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle, yaw_of
 
 
 def to_4dof(T: np.ndarray) -> np.ndarray:

@@ -57,10 +57,9 @@ def rss_mb(pid: int) -> float:
 
 def frames(data: Path | None, tmp: Path) -> list[dict[str, Any]]:
     """Protocol frame messages (without seq) of a synthetic sequence, encoded once."""
+    from robocal.geometry.transforms import T_to_list
     from robocal.model.dataset import Dataset
     from robocal.model.synth import SynthConfig, generate
-
-    from robocal.geometry.transforms import T_to_list
     from robocal.wire.codecs import encode_array
 
     if data is None:
@@ -172,6 +171,7 @@ def main() -> None:
             from dataclasses import replace
 
             import torch
+
             from robocal.model.profiles import load_profile
             from robocal.model.train import TRAIN_CPU, make_checkpoint
             from robocal.model.votenet import CONFIGS, VoteNet

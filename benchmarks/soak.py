@@ -45,6 +45,7 @@ import httpx
 import numpy as np
 from rich.console import Console
 from rich.table import Table
+
 from robocal.client_sim.load import (
     LoadOptions,
     LoadReport,
@@ -54,7 +55,6 @@ from robocal.client_sim.load import (
     run_load_async,
 )
 from robocal.client_sim.server_process import ServerProcess
-
 from robocal.wire.codecs import CODECS
 
 try:  # psutil counts the children too; without it, /proc of the one process

@@ -18,12 +18,12 @@ from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from robocal.client_sim import wire
-from robocal.client_sim.captures import Capture, CaptureSource
-from robocal.client_sim.records import FrameRecord
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
+from robocal.client_sim import wire
+from robocal.client_sim.captures import Capture, CaptureSource
+from robocal.client_sim.records import FrameRecord
 from robocal.geometry.sensors import Sensor
 from robocal.wire.protocol import Error, Result, Welcome
 

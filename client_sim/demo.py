@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
+
 from robocal.client_sim.client import DEFAULT_CODEC, SessionError
 from robocal.client_sim.render import RenderAhead, RenderSpec
 from robocal.client_sim.server_process import ServerProcess

@@ -29,6 +29,8 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 from rich.text import Text
+from websockets.exceptions import ConnectionClosed
+
 from robocal.client_sim import wire
 from robocal.client_sim.captures import Capture
 from robocal.client_sim.client import (
@@ -41,8 +43,6 @@ from robocal.client_sim.client import (
     open_session,
 )
 from robocal.client_sim.summary import Percentiles, percentiles
-from websockets.exceptions import ConnectionClosed
-
 from robocal.geometry.sensors import Sensor
 from robocal.wire.protocol import Error, Result
 

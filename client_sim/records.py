@@ -5,9 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from robocal.client_sim.captures import Truth
 from robocal.client_sim.pose_error import PoseError, calibration_error
-
 from robocal.geometry.transforms import T_from_list, inv_T
 from robocal.wire.protocol import Error, Result
 

@@ -17,13 +17,13 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+
 from robocal.client_sim.captures import Capture, Truth
 from robocal.client_sim.trajectory import Scenario, make_scenario
-from robocal.model.profiles import RobotProfile, load_profile
-from robocal.model.synth import Scene, SequencePlan, SynthConfig, build_room, tof_artefacts
-
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import make_T
+from robocal.model.profiles import RobotProfile, load_profile
+from robocal.model.synth import Scene, SequencePlan, SynthConfig, build_room, tof_artefacts
 
 # The robot's footprint (base frame, x and y) as a few points that, each with model.synth's
 # 0.45 m camera keep-out radius, cover the whole Husky + iiwa box with a margin.

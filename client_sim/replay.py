@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from robocal.client_sim.captures import Capture, Truth
 from robocal.model.dataset import Dataset
 

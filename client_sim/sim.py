@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
+
 from robocal.client_sim import wire
 from robocal.client_sim.captures import CaptureSource
 from robocal.client_sim.client import (

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from pydantic import BaseModel
+
 from robocal.client_sim.pose_error import worst_point_error
 from robocal.client_sim.records import FrameRecord
 

@@ -20,11 +20,11 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from robocal.model.synth import look_at
 from scipy.spatial.transform import Rotation, Slerp
 
 from robocal.geometry.transforms import inv_T, make_T, rot_z
 from robocal.geometry.upright import R_zup_from_yup
+from robocal.model.synth import look_at
 
 
 @dataclass(frozen=True)

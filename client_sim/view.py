@@ -11,6 +11,7 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 from rich.text import Text
+
 from robocal.client_sim.records import FrameRecord
 from robocal.client_sim.summary import (
     PASS_ANGLE_DEG,

@@ -21,6 +21,8 @@ from pathlib import Path
 from fastapi import FastAPI, HTTPException
 from fastapi.responses import Response
 from fastapi.staticfiles import StaticFiles
+
+from robocal.geometry.transforms import T_to_list, TransformError
 from robocal.labeler.geometry import turn_box
 from robocal.labeler.prelabel import DEFAULT_MIN_SCORE, Prelabeler, proposal_for
 from robocal.labeler.schemas import (
@@ -41,8 +43,6 @@ from robocal.labeler.schemas import (
 )
 from robocal.labeler.store import TOOL_NAME, LabelStore, UnknownFrame
 from robocal.model.dataset import RobotLabel
-
-from robocal.geometry.transforms import T_to_list, TransformError
 
 STATIC = Path(__file__).parent / "static"
 

@@ -17,11 +17,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from robocal.labeler.store import LabelStore
-from robocal.model.dataset import PROPOSED, RobotLabel
 
 from robocal.geometry.transforms import inv_T, transform_points
 from robocal.geometry.upright import T_world_upright
+from robocal.labeler.store import LabelStore
+from robocal.model.dataset import PROPOSED, RobotLabel
 
 log = logging.getLogger("robocal.label")
 

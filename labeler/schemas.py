@@ -6,10 +6,10 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from robocal.labeler.geometry import box_outline
-from robocal.model.dataset import Label, RobotLabel
 
 from robocal.geometry.transforms import T_from_list, T_to_list
+from robocal.labeler.geometry import box_outline
+from robocal.model.dataset import Label, RobotLabel
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Transform = Annotated[list[float], Field(min_length=16, max_length=16,

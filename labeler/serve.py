@@ -11,6 +11,7 @@ from pathlib import Path
 
 import uvicorn
 from fastapi import FastAPI
+
 from robocal.labeler.app import create_label_app
 from robocal.labeler.geometry import DEFAULT_CONFIG, GeometryConfig
 from robocal.labeler.prelabel import DEFAULT_MIN_SCORE, Prelabeler

@@ -18,6 +18,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+import robocal
+from robocal.geometry.transforms import transform_points
 from robocal.labeler.geometry import (
     DEFAULT_CONFIG,
     CornerBox,
@@ -26,9 +29,6 @@ from robocal.labeler.geometry import (
     turn_box,
 )
 from robocal.model.dataset import LABELLED, NO_ROBOT, PROPOSED, SKIPPED, Dataset, Label, RobotLabel
-
-import robocal
-from robocal.geometry.transforms import transform_points
 
 TOOL_SOURCE = "tool"
 TOOL_NAME = f"robocal-label/{robocal.__version__}"

@@ -22,10 +22,10 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import torch
-from robocal.model.profiles import RobotProfile
-from robocal.model.votenet import VoteNet, VoteNetConfig
 
 from robocal.errors import UsageError
+from robocal.model.profiles import RobotProfile
+from robocal.model.votenet import VoteNet, VoteNetConfig
 
 CHECKPOINT_FORMAT = "robocal-votenet"
 CHECKPOINT_VERSION = 1

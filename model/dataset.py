@@ -22,11 +22,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from robocal.model.profiles import RobotProfile
 
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import T_from_list, T_to_list, inv_T, transform_points
 from robocal.geometry.upright import T_world_upright, label_to_upright
+from robocal.model.profiles import RobotProfile
 
 FORMAT = "robocal-dataset"
 VERSION = 1

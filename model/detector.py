@@ -19,13 +19,13 @@ from typing import Any, overload
 
 import numpy as np
 import torch
+
+from robocal.errors import UsageError
+from robocal.geometry.boxes import T_from_box, nms
 from robocal.model.augment import subsample
 from robocal.model.checkpoint import load_checkpoint, pick_device
 from robocal.model.profiles import RobotProfile
 from robocal.model.votenet import VoteNet, VoteNetConfig
-
-from robocal.errors import UsageError
-from robocal.geometry.boxes import T_from_box, nms
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "husky_iiwa.pt"
 

@@ -19,9 +19,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from robocal.model.dataset import Dataset
 
 from robocal.geometry.boxes import box_iou_3d, points_in_box, yaw_error
+from robocal.model.dataset import Dataset
 
 FLIP_DEG = 90.0
 
@@ -297,11 +297,10 @@ def evaluate_fit(data: str | Path, checkpoint: str | Path | None = None, device:
     ``joints``: give the fit the arm's joint positions the frame was rendered with (a label's
     ``extra["joints"]``, what a client sends as ``joints``); otherwise the arm is unknown.
     """
+    from robocal.geometry.boxes import box_from_T
     from robocal.model.detector import Detector
     from robocal.model.refine import PoseFitter
     from robocal.model.robot_model import load_robot_model
-
-    from robocal.geometry.boxes import box_from_T
 
     det = Detector.load(checkpoint, device=device)
     prof = det.profile

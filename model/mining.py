@@ -22,6 +22,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+
 from robocal.model.dataset import _UMASK, Dataset, write_atomic
 
 

@@ -32,10 +32,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from robocal.model.robot_model import RobotModel, voxel_first
 from scipy.spatial import cKDTree
 
 from robocal.geometry.transforms import make_T, rot_z, yaw_of
+from robocal.model.robot_model import RobotModel, voxel_first
 
 
 @dataclass(frozen=True)

@@ -28,9 +28,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from robocal.model.profiles import BUILTIN_DIR, RobotProfile
 
 from robocal.geometry.transforms import make_T, rpy_to_R
+from robocal.model.profiles import BUILTIN_DIR, RobotProfile
 
 SPACING_M = 0.015  # surface sample spacing: finer than the sensor's footprint at 1 m
 CACHE_VERSION = 1

@@ -24,12 +24,12 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from robocal.model.dataset import LABELLED, NO_ROBOT, Dataset, DepthFrame, Label, RobotLabel
-from robocal.model.profiles import RobotProfile, load_profile
 
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import inv_T, make_T, rot_z, rpy_to_R, yaw_of
 from robocal.geometry.upright import R_zup_from_yup
+from robocal.model.dataset import LABELLED, NO_ROBOT, Dataset, DepthFrame, Label, RobotLabel
+from robocal.model.profiles import RobotProfile, load_profile
 
 # synth-2: the headset world's origin lies in the room (synth-1: up to 28 m away); the
 # detector's view (points and boxes in the upright frame) is the same for both.

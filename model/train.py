@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import DataLoader
+
 from robocal.model.augment import AugmentConfig, augment, subsample
 from robocal.model.checkpoint import (  # noqa: F401  export_weights: robocal/cli.py's name
     export_weights,
@@ -39,7 +41,6 @@ from robocal.model.checkpoint import (  # noqa: F401  export_weights: robocal/cl
 from robocal.model.dataset import Dataset
 from robocal.model.plot import plot_losses
 from robocal.model.votenet import VoteNet, VoteNetConfig, get_config, votenet_loss
-from torch.utils.data import DataLoader
 
 VAL_EPOCH = 2**30  # the epoch key of validation samples (no epoch reaches it)
 

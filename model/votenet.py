@@ -21,6 +21,7 @@ from typing import Any
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
 from robocal.model.pointops import (
     ball_query,
     furthest_point_sample,

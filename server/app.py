@@ -18,13 +18,13 @@ import contextlib
 from collections.abc import AsyncIterator
 
 from fastapi import FastAPI
+
+import robocal
 from robocal.server import health, predict, session_http, stream
 from robocal.server.http_io import install_error_handlers
 from robocal.server.openapi import install_openapi
 from robocal.server.runtime import Runtime
 from robocal.server.settings import Settings
-
-import robocal
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

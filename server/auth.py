@@ -13,9 +13,9 @@ from collections.abc import Mapping
 from typing import Annotated
 
 from fastapi import Depends
-from robocal.server.runtime import Runtime, get_runtime
 from starlette.requests import Request
 
+from robocal.server.runtime import Runtime, get_runtime
 from robocal.wire.protocol import ErrorCode, ProtocolError
 
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
+
 from robocal.server.calibration import SessionCalibration
 from robocal.server.metrics import Metrics
 from robocal.server.prep import CheckedInput, PrepLimits, decode_frame
@@ -23,7 +24,6 @@ from robocal.server.service import Service
 from robocal.server.sessions import SessionRegistry
 from robocal.server.settings import Settings
 from robocal.server.worker import Inference, Job, Submit, WorkerStopped
-
 from robocal.wire.protocol import ErrorCode, ProtocolError, Result
 
 

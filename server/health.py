@@ -6,11 +6,11 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse, Response
-from robocal.server import metrics as metrics_mod
-from robocal.server.runtime import SERVER_NAME, Runtime, get_runtime
 
 import robocal
 from robocal.geometry.sensors import PRESETS
+from robocal.server import metrics as metrics_mod
+from robocal.server.runtime import SERVER_NAME, Runtime, get_runtime
 from robocal.wire.codecs import CODECS
 from robocal.wire.protocol import PROTOCOL_VERSION, Info
 

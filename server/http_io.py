@@ -13,9 +13,9 @@ from typing import Any
 import msgpack
 from fastapi import FastAPI
 from fastapi.responses import JSONResponse, Response
-from robocal.server.runtime import get_runtime
 from starlette.requests import Request
 
+from robocal.server.runtime import get_runtime
 from robocal.wire.protocol import ErrorCode, HttpError, ProtocolError
 
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")

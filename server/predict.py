@@ -18,12 +18,12 @@ from fastapi.exceptions import HTTPException, RequestValidationError
 from fastapi.responses import Response
 from fastapi.routing import APIRoute
 from pydantic import ValidationError
+from starlette.requests import Request
+
 from robocal.server.auth import require_token
 from robocal.server.http_io import is_msgpack_body, read_body, respond, wants_msgpack
 from robocal.server.prep import check_request
 from robocal.server.runtime import Runtime, get_runtime
-from starlette.requests import Request
-
 from robocal.wire.protocol import (
     ErrorCode,
     HttpError,

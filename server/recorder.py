@@ -45,12 +45,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from robocal.model.dataset import PROPOSED, Dataset, DepthFrame, Label, RobotLabel
-from robocal.model.profiles import RobotProfile
-from robocal.server.prep import CheckedInput, PrepLimits
 
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import T_from_list
+from robocal.model.dataset import PROPOSED, Dataset, DepthFrame, Label, RobotLabel
+from robocal.model.profiles import RobotProfile
+from robocal.server.prep import CheckedInput, PrepLimits
 from robocal.wire.codecs import CodecError, decode_array
 
 log = logging.getLogger("robocal.recorder")

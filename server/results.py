@@ -14,12 +14,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from robocal.server.calibration import SessionCalibration
-from robocal.server.prep import UprightCloud
-from robocal.server.worker import Inference
 
 from robocal.geometry.transforms import T_to_list
 from robocal.geometry.upright import detection_to_world
+from robocal.server.calibration import SessionCalibration
+from robocal.server.prep import UprightCloud
+from robocal.server.worker import Inference
 from robocal.wire.protocol import (
     Calibration,
     Detection,
@@ -29,7 +29,6 @@ from robocal.wire.protocol import (
     Result,
     Timing,
 )
-
 
 UNKNOWN_SIGMA_T_M = 1e6  # sigma_t_m while searching with no verified frame
 UNKNOWN_SIGMA_YAW_DEG = 180.0

@@ -10,6 +10,9 @@ from __future__ import annotations
 import asyncio
 import logging
 
+from starlette.requests import HTTPConnection
+
+import robocal
 from robocal.server.frames import FramePath
 from robocal.server.metrics import Metrics
 from robocal.server.prep import PrepLimits
@@ -17,9 +20,6 @@ from robocal.server.recorder import Recorder
 from robocal.server.service import Service
 from robocal.server.sessions import SessionRegistry
 from robocal.server.settings import Settings
-from starlette.requests import HTTPConnection
-
-import robocal
 from robocal.wire.protocol import Limits
 
 log = logging.getLogger("robocal.server")

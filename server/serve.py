@@ -22,13 +22,13 @@ from types import FrameType
 
 import uvicorn
 from fastapi import FastAPI
+
+from robocal.errors import UsageError
+from robocal.ports import check_port_free
 from robocal.server.app import create_app
 from robocal.server.recorder import check_record_dir
 from robocal.server.runtime import Runtime
 from robocal.server.settings import Settings
-
-from robocal.errors import UsageError
-from robocal.ports import check_port_free
 
 log = logging.getLogger("robocal.server")
 

@@ -21,7 +21,6 @@ from robocal.server.metrics import Metrics
 from robocal.server.settings import Settings
 from robocal.server.warmup import warm_up
 from robocal.server.worker import InferenceWorker, Job, Submit
-
 from robocal.wire.protocol import ModelInfo
 
 log = logging.getLogger("robocal.server")
@@ -77,6 +76,7 @@ class Service:
     def _load_model(self) -> Any:
         # Imported here: torch and the model stay out of processes that only parse settings.
         import torch
+
         from robocal.model.detector import Detector
 
         threads = self.settings.torch_threads or os.cpu_count() or 1

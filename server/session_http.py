@@ -14,14 +14,14 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends
 from fastapi.responses import Response
+from starlette.requests import Request
+
+from robocal.geometry.transforms import T_to_list
 from robocal.server.auth import require_token
 from robocal.server.http_io import respond
 from robocal.server.results import UNKNOWN_SIGMA_T_M, UNKNOWN_SIGMA_YAW_DEG
 from robocal.server.runtime import Runtime, get_runtime
 from robocal.server.sessions import ENDED_KEPT
-from starlette.requests import Request
-
-from robocal.geometry.transforms import T_to_list
 from robocal.wire.protocol import ErrorCode, Fused, ProtocolError
 
 router = APIRouter()

@@ -31,13 +31,13 @@ import msgpack
 import numpy as np
 from fastapi import APIRouter, Depends
 from pydantic import ValidationError
+from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
+
+from robocal.geometry.sensors import Sensor
 from robocal.server.auth import bearer_token, token_ok
 from robocal.server.prep import check_frame, resolve_sensor, resolve_world_up
 from robocal.server.runtime import SERVER_NAME, Runtime, get_runtime
 from robocal.server.worker import Job, Submit, WorkerStopped
-from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
-
-from robocal.geometry.sensors import Sensor
 from robocal.wire.protocol import (
     PROTOCOL_VERSION,
     Error,

@@ -33,9 +33,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from robocal.server.metrics import Metrics
-
 from robocal.errors import UsageError
+from robocal.server.metrics import Metrics
 
 log = logging.getLogger("robocal.worker")
 

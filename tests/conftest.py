@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from robocal.model.synth import SynthConfig, generate
 
 # A seed whose 40 frames include a sequence without the robot, look-away frames and

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
-from robocal.model.augment import AugmentConfig, augment, flip_x, flip_y, rotate_z, scale, subsample
 
 from robocal.geometry.boxes import points_in_box
+from robocal.model.augment import AugmentConfig, augment, flip_x, flip_y, rotate_z, scale, subsample
 
 
 @pytest.fixture

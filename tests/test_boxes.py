@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-from robocal.model.profiles import load_profile
 
 from robocal.geometry.boxes import (
     T_from_box,
@@ -13,6 +12,7 @@ from robocal.geometry.boxes import (
     yaw_error,
 )
 from robocal.geometry.transforms import make_T, rot_z
+from robocal.model.profiles import load_profile
 
 BOX = np.array([1.0, 2.0, 0.62, 1.31, 0.70, 1.24, 0.4])
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from robocal.geometry.transforms import inv_T, make_T, rot_z, rotation_angle_deg, rpy_to_R
 from robocal.server.calibration import (
     SIGMA_POS_M,
     SIGMA_YAW_RAD,
@@ -12,8 +14,6 @@ from robocal.server.calibration import (
     frame_T_map_world,
     fuse,
 )
-
-from robocal.geometry.transforms import inv_T, make_T, rot_z, rotation_angle_deg, rpy_to_R
 
 CENTER_BASE = np.array([0.155, 0.0, 0.62])  # husky_iiwa's box centre in the base frame
 

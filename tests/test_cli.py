@@ -142,12 +142,11 @@ def test_serve_help_shows_environment_variables_and_defaults() -> None:
 
 
 def test_choices_are_the_libraries_own() -> None:
+    from robocal.cli import Codec, Heading, LogLevel, SensorPreset, TrainConfigName
     from robocal.client_sim.wire import POINTS
+    from robocal.geometry.sensors import PRESETS
     from robocal.model.train import TRAIN_CONFIGS
     from robocal.server.settings import Settings
-
-    from robocal.cli import Codec, Heading, LogLevel, SensorPreset, TrainConfigName
-    from robocal.geometry.sensors import PRESETS
     from robocal.wire.codecs import CODECS
 
     assert {c.value for c in Codec} == {*CODECS, POINTS}

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from robocal.client_sim.captures import Truth
 from robocal.client_sim.client import ClientConfig, SessionError, run_session
 from robocal.client_sim.load import LoadOptions, LoadProgress, prepare_frames, run_load_async
@@ -34,10 +35,9 @@ from robocal.client_sim.trajectory import (
     RobotPath,
     make_scenario,
 )
+from robocal.geometry.transforms import inv_T, make_T, rot_z, yaw_of
 from robocal.model.synth import SynthConfig, generate
 from robocal.server.settings import Settings
-
-from robocal.geometry.transforms import inv_T, make_T, rot_z, yaw_of
 from robocal.wire.protocol import Result
 from tests.test_server_helpers import live_server, write_random_checkpoint
 
@@ -354,6 +354,7 @@ def test_demo_runs_end_to_end_with_a_server_process(tmp_path: Path) -> None:
     """The demo's plumbing (server child process, renderer, stream, verdict, exit code) with
     the tiny random model: it runs and judges; only the shipped model can pass."""
     from rich.console import Console
+
     from robocal.client_sim.demo import DemoOptions, run_demo
 
     ckpt = write_random_checkpoint(tmp_path / "tiny.pt")

@@ -2,6 +2,9 @@ import json
 
 import numpy as np
 import pytest
+
+from robocal.geometry.sensors import Sensor
+from robocal.geometry.transforms import make_T, rot_z
 from robocal.model.dataset import (
     LABELLED,
     NO_ROBOT,
@@ -12,9 +15,6 @@ from robocal.model.dataset import (
     RobotLabel,
 )
 from robocal.model.profiles import load_profile
-
-from robocal.geometry.sensors import Sensor
-from robocal.geometry.transforms import make_T, rot_z
 
 
 @pytest.fixture

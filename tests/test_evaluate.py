@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from robocal.model.evaluate import FrameResult, average_precision, compute_metrics, match_frame
 
 CB = np.array([0.155, 0.0, 0.62])

@@ -10,16 +10,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from robocal.labeler.app import create_label_app
-from robocal.labeler.prelabel import Prelabeler
-from robocal.labeler.store import LabelStore
-from robocal.model.dataset import PROPOSED, Dataset, Label, RobotLabel
 from typer.testing import CliRunner
 
 from robocal.cli import app as cli
 from robocal.geometry.boxes import box_from_T
 from robocal.geometry.transforms import inv_T
 from robocal.geometry.upright import T_world_upright
+from robocal.labeler.app import create_label_app
+from robocal.labeler.prelabel import Prelabeler
+from robocal.labeler.store import LabelStore
+from robocal.model.dataset import PROPOSED, Dataset, Label, RobotLabel
 from tests.test_label_helpers import CENTER_BASE, SIZE, Truth, make_dataset
 
 # Robot yaw and the headset's angle from the robot's front: frame 1 is seen from behind, so

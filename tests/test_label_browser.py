@@ -19,9 +19,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+
 from robocal.labeler.serve import make_app, make_server
 from robocal.model.dataset import PROPOSED, Dataset, Label, RobotLabel
-
 from tests.test_label_helpers import SIZE, Truth, make_dataset
 
 CHROMIUM = Path("/usr/bin/chromium")

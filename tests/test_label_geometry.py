@@ -7,6 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from robocal.geometry.boxes import box_corners, box_from_T, box_iou_3d
+from robocal.geometry.transforms import inv_T, make_T, rot_z, transform_points, yaw_of
+from robocal.geometry.upright import R_zup_from_yup, T_world_upright
 from robocal.labeler.geometry import (
     GeometryConfig,
     box_from_corners,
@@ -14,10 +18,6 @@ from robocal.labeler.geometry import (
     right_angle_corner,
     turn_box,
 )
-
-from robocal.geometry.boxes import box_corners, box_from_T, box_iou_3d
-from robocal.geometry.transforms import inv_T, make_T, rot_z, transform_points, yaw_of
-from robocal.geometry.upright import R_zup_from_yup, T_world_upright
 from tests.test_label_helpers import (
     CENTER_BASE,
     SIZE,

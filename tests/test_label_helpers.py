@@ -11,12 +11,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from robocal.model.dataset import Dataset, Frame
-from robocal.model.profiles import load_profile
 
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import inv_T, make_T, rot_z, transform_points
 from robocal.geometry.upright import R_zup_from_yup
+from robocal.model.dataset import Dataset, Frame
+from robocal.model.profiles import load_profile
 
 # husky_iiwa's box in its base frame (ROBOT.md).
 BOX_MIN = np.array([-0.50, -0.35, 0.0])

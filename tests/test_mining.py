@@ -7,14 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from robocal.model.dataset import Dataset, DepthFrame
-from robocal.model.detector import Detector
-from robocal.model.mining import build_mix, mine, read_scores, write_scores
-from robocal.model.profiles import load_profile
 from typer.testing import CliRunner
 
 from robocal.cli import app
 from robocal.geometry.sensors import Sensor
+from robocal.model.dataset import Dataset, DepthFrame
+from robocal.model.detector import Detector
+from robocal.model.mining import build_mix, mine, read_scores, write_scores
+from robocal.model.profiles import load_profile
 from tests.test_server_helpers import write_random_checkpoint
 from tests.test_votenet import make_dataset
 

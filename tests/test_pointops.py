@@ -11,6 +11,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
+
 from robocal.model import pointops as po
 
 # ------------------------------------------------------------------------------------------

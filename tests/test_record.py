@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from robocal.model.dataset import Dataset
-from robocal.server.prep import PrepLimits, check_frame, resolve_sensor
-from robocal.server.recorder import Recorder, check_record_dir
 
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import T_to_list
+from robocal.model.dataset import Dataset
+from robocal.server.prep import PrepLimits, check_frame, resolve_sensor
+from robocal.server.recorder import Recorder, check_record_dir
 from robocal.wire.codecs import encode_array
 from robocal.wire.protocol import Detection, Frame
 from robocal.wire.protocol import Sensor as SensorMsg

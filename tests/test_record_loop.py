@@ -15,15 +15,15 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
+from robocal.cli import app as cli
+from robocal.geometry.sensors import Sensor
 from robocal.labeler.store import LabelStore
 from robocal.model.dataset import Dataset
 from robocal.model.synth import SynthConfig, generate
 from robocal.model.train import train
 from robocal.server.settings import Settings
-from typer.testing import CliRunner
-
-from robocal.cli import app as cli
-from robocal.geometry.sensors import Sensor
 from tests.test_label_helpers import base_corners
 from tests.test_server_helpers import (
     TINY_OVERRIDES,

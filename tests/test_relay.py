@@ -196,7 +196,6 @@ def test_relay_survives_headset_and_server_going_away(scene, tmp_path) -> None:
     import socket
 
     from robocal.server.settings import Settings
-
     from tests.test_server_helpers import write_random_checkpoint
 
     settings = Settings(checkpoint=write_random_checkpoint(tmp_path / "tiny.pt"), device="cpu",

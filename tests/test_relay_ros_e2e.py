@@ -60,7 +60,6 @@ def scene(core: RosCore):  # noqa: ANN201
 @pytest.fixture(scope="module")
 def server(core: RosCore) -> Iterator:
     from robocal.server.settings import Settings
-
     from tests.test_server_helpers import live_server
 
     with live_server(Settings(device="cpu")) as srv:
@@ -115,9 +114,9 @@ def _read_tf(buf, after: float) -> np.ndarray | None:  # noqa: ANN001
 
 def _direct(scene, server, stale: set[int]) -> dict:  # noqa: ANN001
     """The same frames straight to the server (no relay, no ROS), truth as T_map_base."""
-    from robocal.client_sim import wire
     from websockets.sync.client import connect
 
+    from robocal.client_sim import wire
     from robocal.relay.standin import StandIn
     from robocal.wire.codecs import encode_array
     from robocal.wire.protocol import Array, Frame, Result

@@ -22,10 +22,10 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
-from robocal.model.dataset import Dataset
-from robocal.server.settings import Settings
 
 from robocal.geometry.transforms import T_from_list, T_to_list, inv_T, rotation_angle_deg
+from robocal.model.dataset import Dataset
+from robocal.server.settings import Settings
 from robocal.wire.codecs import encode_array
 from tests.test_server_helpers import (
     Client,

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+
 from robocal.server.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[1]

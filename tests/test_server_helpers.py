@@ -22,13 +22,13 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import httpx  # noqa: E402
 import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
-from robocal.client_sim.server_process import Loopback  # noqa: E402
-from robocal.server.serve import DrainingServer, make_server  # noqa: E402
-from robocal.server.settings import Settings  # noqa: E402
 from websockets.asyncio.client import ClientConnection, connect  # noqa: E402
 from websockets.exceptions import ConnectionClosed  # noqa: E402
 
+from robocal.client_sim.server_process import Loopback  # noqa: E402
 from robocal.geometry.transforms import T_to_list  # noqa: E402
+from robocal.server.serve import DrainingServer, make_server  # noqa: E402
+from robocal.server.settings import Settings  # noqa: E402
 from robocal.wire.codecs import encode_array  # noqa: E402
 
 # A random-init model small enough to answer in tens of milliseconds on 2 cores. Its
@@ -44,6 +44,7 @@ TINY_OVERRIDES = dict(
 def write_random_checkpoint(path: Path, config: str = "tiny", seed: int = 0) -> Path:
     """A checkpoint in model.train's format with random weights: 'tiny' or 'cpu' sized."""
     import torch
+
     from robocal.model.profiles import load_profile
     from robocal.model.train import TRAIN_CPU, make_checkpoint
     from robocal.model.votenet import CPU, VoteNet

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from robocal.server.prep import PrepLimits, check_frame, decode_frame, resolve_sensor
 
 from robocal.geometry.sensors import PRESETS, Sensor, lut_from_intrinsics
 from robocal.geometry.transforms import T_to_list, make_T, rot_y
 from robocal.geometry.upright import R_zup_from_yup
+from robocal.server.prep import PrepLimits, check_frame, decode_frame, resolve_sensor
 from robocal.wire.codecs import encode_array
 from robocal.wire.protocol import ErrorCode, Frame, ProtocolError
 from robocal.wire.protocol import Sensor as SensorMsg

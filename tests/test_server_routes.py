@@ -6,6 +6,7 @@ from __future__ import annotations
 import msgpack
 import pytest
 from fastapi.testclient import TestClient
+
 from robocal.server.app import create_app
 from robocal.server.settings import Settings
 

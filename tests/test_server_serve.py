@@ -9,12 +9,12 @@ import zipfile
 from pathlib import Path
 
 import pytest
-from robocal.server import serve
-from robocal.server.serve import check_checkpoint, preflight
-from robocal.server.settings import Settings
 
 from robocal.errors import UsageError
 from robocal.ports import check_port_free
+from robocal.server import serve
+from robocal.server.serve import check_checkpoint, preflight
+from robocal.server.settings import Settings
 from tests.test_server_helpers import write_random_checkpoint
 
 

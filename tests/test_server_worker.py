@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+
 from robocal.server.metrics import Metrics
 from robocal.server.worker import InferenceWorker, Job, Submit, WorkerStopped
 

@@ -3,11 +3,11 @@
 import filecmp
 
 import numpy as np
-from robocal.model.dataset import LABELLED, NO_ROBOT, Dataset
-from robocal.model.synth import SynthConfig, generate
 
 from robocal.geometry.boxes import points_in_box
 from robocal.geometry.transforms import T_from_list, inv_T, transform_points
+from robocal.model.dataset import LABELLED, NO_ROBOT, Dataset
+from robocal.model.synth import SynthConfig, generate
 
 
 def robot_points_inside(ds: Dataset, i: int) -> tuple[int, int]:

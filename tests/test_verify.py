@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle, yaw_of
 from robocal.model.dataset import Dataset
 from robocal.model.detector import Detector
 from robocal.model.profiles import load_profile
@@ -21,8 +23,6 @@ from robocal.model.refine import PoseFitter
 from robocal.model.robot_model import build_robot_model, load_robot_model
 from robocal.model.synth import SynthConfig, generate
 from robocal.server.settings import Settings
-
-from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle, yaw_of
 from tests.test_server_helpers import Client, frame_msg, live_server
 
 

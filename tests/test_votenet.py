@@ -16,6 +16,12 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 import torch
+
+from robocal.errors import UsageError
+from robocal.geometry.boxes import T_from_box
+from robocal.geometry.sensors import Sensor
+from robocal.geometry.transforms import make_T, rot_z
+from robocal.geometry.upright import R_zup_from_yup
 from robocal.model.dataset import NO_ROBOT, Dataset, DepthFrame, Label, RobotLabel
 from robocal.model.profiles import load_profile
 from robocal.model.votenet import (
@@ -28,12 +34,6 @@ from robocal.model.votenet import (
     get_config,
     votenet_loss,
 )
-
-from robocal.errors import UsageError
-from robocal.geometry.boxes import T_from_box
-from robocal.geometry.sensors import Sensor
-from robocal.geometry.transforms import make_T, rot_z
-from robocal.geometry.upright import R_zup_from_yup
 
 torch.set_num_threads(2)
 
