@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from robocal.geometry.transforms import make_T, rot_z, yaw_of
+from robocal.geometry.transforms import make_T, rot_z, wrap_angle, yaw_of
 from robocal.model.robot_model import RobotModel, voxel_first
 
 
@@ -53,6 +53,7 @@ class FitConfig:
     converged_m: float = 5e-4  # an increment below these ends the iterations
     converged_rad: float = 5e-4
     starts: int = 8  # yaw starts: the detector's, its flip, then 45-degree steps between
+    ambiguous_ratio: float = 0.9  # a turned-round rival this close: the heading is a guess
     good_enough: float = 0.85  # share of the visible surface explained that ends the search
     # verification
     ray_rad: float = 0.006  # a measured point within this angle is on the model point's ray
@@ -63,7 +64,7 @@ class FitConfig:
     min_coverage: float = 0.60
     min_inlier_frac: float = 0.88
     max_rmse_m: float = 0.02
-    max_seen_through: float = 0.15
+    max_seen_through: float = 0.10  # correct fits: p95 0.05 on the tuning set
     min_visible: int = 80  # model points the camera can see: fewer, nothing to verify on
     min_arm_points: int = 15  # shoulder rays that must be measured (the arm's mount in view)
     max_arm_through: float = 0.5  # share of them seen through: no arm stands there
@@ -217,9 +218,19 @@ class PoseFitter:
                 if arm[b] > 2 * max(arm[a], 1):
                     best = b
         params = results[best][0]
+        # With the whole robot modelled, a heading whose turn-round explains the surface as
+        # well cannot be told (the arm out of view): a guess is not a verification.
+        rivals = [r[1] for r in results
+                  if abs(wrap_angle(r[0][3] - params[3])) > np.pi / 2]
+        ambiguous = joints is not None and bool(rivals) and \
+            max(rivals) >= cfg.ambiguous_ratio * results[best][1]
         params, _, H, _ = self._icp(tree, near, P, N, params, cfg.fine_iters, cfg.fine_corr_m)
         T = _pose(*params)
         fit = self._verify(cloud, near, tree, P, N, T, joints, H)
+        if ambiguous:
+            fit.verified = False
+            fit.reasons.append("heading ambiguous: turned round, the robot explains the "
+                               "surface as well")
         fit.starts = len(starts)
         fit.flipped = best == 1
         return fit
