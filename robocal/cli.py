@@ -115,6 +115,7 @@ Heading = StrEnum("Heading", ["bins", "direct"])
 SensorPreset = StrEnum("SensorPreset", ["hl2_longthrow", "hl2_ahat", "hl1_longthrow"])
 Codec = StrEnum("Codec", ["rvl", "zstd", "lz4", "png", "raw", "points"])
 LogLevel = StrEnum("LogLevel", ["debug", "info", "warning", "error"])
+ArmMotion = StrEnum("ArmMotion", ["transport", "random"])
 
 
 # -- checks of what the user gave -------------------------------------------------------------
@@ -229,9 +230,22 @@ def synth(
     decoys: Annotated[float, typer.Option(
         min=0.0, max=1.0, help="Share of robot-free sequences with a look-alike (a robot-sized "
                                "cabinet, a Husky alone) where the robot would be.")] = 0.0,
+    arm: Annotated[ArmMotion, typer.Option(
+        help="transport: the profile's arm pose held; random: each sequence moves the arm "
+             "between two poses within the URDF's joint limits (frames record the joints).")]
+    = ArmMotion.transport,
+    lut: Annotated[Path | None, typer.Option(
+        help="A real lens: a (H,W,2) float32 .npy unit-plane LUT replacing the preset's "
+             "(model/lenses/hl2_longthrow_uv2xy_hl2ss.npy is a real HoloLens 2's).")] = None,
+    lens_jitter_deg: Annotated[float, typer.Option(
+        min=0.0, help="Move the lens's focal scale and centre by about this many degrees, as "
+                      "one device differs from another (HL2: about 1).")] = 0.0,
 ) -> None:
     """Render synthetic headset depth frames of the robot in randomised rooms."""
-    over: dict = {"frames_per_sequence": frames_per_sequence, "p_decoy": decoys}
+    if lut is not None and not lut.is_file():
+        raise UsageError(f"--lut {lut}: no such file")
+    over: dict = {"frames_per_sequence": frames_per_sequence, "p_decoy": decoys,
+                  "arm": arm.value}
     if robot_absent is not None:
         over["p_robot_absent"] = robot_absent
     if look_away is not None:
@@ -260,7 +274,8 @@ def synth(
 
         with _refused(FileExistsError, ValueError):  # an existing output, an unknown robot
             summary = generate(out, frames, seed, robot=robot, sensor=sensor.value,
-                               workers=workers, cfg=cfg, progress=advance)
+                               workers=workers, cfg=cfg, progress=advance, lut=lut,
+                               lens_jitter_deg=lens_jitter_deg)
     typer.echo(f"{summary['frames']} frames in {summary['seconds']:.1f} s "
                f"({summary['frames_per_s']:.1f} frames/s, {workers} workers) -> {out}")
     typer.echo(json.dumps(dataset_stats(out)))

@@ -127,3 +127,26 @@ def test_decoys_stand_where_the_robot_would_be(tmp_path):
         assert "decoys" not in without.label(i).extra["scene"]
         assert _points_at_the_robots_place(with_, i) > 100
         assert _points_at_the_robots_place(without, i) < 20
+
+
+def test_arm_moves_within_its_limits_and_a_real_lens_renders(tmp_path) -> None:
+    """--arm random: joints recorded per frame, inside the URDF's limits, changing within a
+    sequence; --lut: the dataset's sensor is the given lens."""
+    from pathlib import Path
+
+    from robocal.model.dataset import Dataset
+    from robocal.model.synth import SynthConfig, generate
+
+    lut = Path(__file__).parents[1] / "model" / "lenses" / "hl2_longthrow_uv2xy_hl2ss.npy"
+    out = tmp_path / "arm"
+    generate(out, 3, seed=4, cfg=SynthConfig(arm="random", p_robot_absent=0.0,
+                                             frames_per_sequence=3), lut=lut)
+    ds = Dataset(out)
+    np.testing.assert_array_equal(ds.sensor.lut, np.load(lut))
+    joints = [ds.label(f).extra["joints"] for f in ds.ids]
+    limits = {f"lbr_iiwa_joint_{i}": lim for i, lim in
+              enumerate([2.967, 2.094, 2.967, 2.094, 2.967, 2.094, 3.054], start=1)}
+    for q in joints:
+        assert set(q) == set(limits)
+        assert all(abs(v) <= limits[k] + 1e-6 for k, v in q.items())
+    assert any(abs(joints[0][k] - joints[-1][k]) > 0.05 for k in limits)  # it moved
