@@ -11,7 +11,8 @@ samples) is registered to the observed points near it by
   result projected to 4 DoF (roll and pitch dropped),
 - ``open3d-plane-tukey``: open3d's point-to-plane ICP with a Tukey robust kernel (6 DoF,
   projected), using the model's own normals,
-each with the same correspondence distance schedule's widest and narrowest settings. Reported:
+each with the same correspondence distance schedule's widest and narrowest settings; and the
+whole of ``PoseFitter.fit`` as the server runs it (every start, verification). Reported:
 the share of frames within 2 cm / 2 degrees of the truth, the median error, the median CPU
 time (process time, single-threaded: it holds on a shared machine, unlike wall time).
 """
@@ -92,7 +93,11 @@ def main() -> None:
             T = r.transformation
         return to_4dof(T)
 
-    methods = {"own-4dof": own, "small_gicp-plane": sg("PLANE_ICP"),
+    def full(near, T0, cloud):
+        return fitter.fit(cloud, T0).T_upright_base
+
+    methods = {"PoseFitter.fit (all starts + verification)": full, "own-4dof": own,
+               "small_gicp-plane": sg("PLANE_ICP"),
                "small_gicp-gicp": sg("GICP"), "open3d-plane-tukey": o3d_plane}
     res = {k: {"pos": [], "yaw": [], "ms": []} for k in methods}
     for fid in ds.ids:
@@ -109,7 +114,7 @@ def main() -> None:
         for k, fn in methods.items():
             # CPU time of this process, not wall time: the figure holds on a shared machine
             t0 = time.process_time()
-            T = fn(near, T0)
+            T = fn(near, T0, s.points) if fn is full else fn(near, T0)
             res[k]["ms"].append(1000 * (time.process_time() - t0))
             res[k]["pos"].append(float(np.linalg.norm(T[:3, 3] - T_true[:3, 3])))
             res[k]["yaw"].append(float(np.degrees(abs(wrap_angle(
@@ -120,7 +125,7 @@ def main() -> None:
         out[k] = {"frames": len(pos), "within_2cm_2deg": float(np.mean((pos < 0.02) & (yaw < 2))),
                   "pos_median_m": float(np.median(pos)), "yaw_median_deg": float(np.median(yaw)),
                   "cpu_ms_median": float(np.median(r["ms"]))}
-        print(f"{k:20s} {out[k]}")
+        print(f"{k:44s} {out[k]}")
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
 
