@@ -169,7 +169,7 @@ def test_percentiles_and_send_rate() -> None:
 
 def _record(seq: int, *, answered: bool = True, err_m: float | None = None,
             err_deg: float = 0.1, dropped: int = 0, late: float = 0.0,
-            error: str | None = None) -> FrameRecord:
+            error: str | None = None, status: str = "locked") -> FrameRecord:
     """A record at 5 Hz whose fused estimate is off by err_m along x (world = map here)."""
     truth = Truth(np.eye(4), make_T(np.eye(3), [0.1 * seq, 0.0, 0.0]))
     rec = FrameRecord(seq=seq, t=100 + seq * 0.2, sequence="s", nominal_at=seq * 0.2,
@@ -185,7 +185,8 @@ def _record(seq: int, *, answered: bool = True, err_m: float | None = None,
         if T_est is not None:
             res["calibration"] = {"fused": {"T_map_world": T_est.reshape(16).tolist(),
                                             "frames": seq + 1, "inliers": seq + 1,
-                                            "sigma_t_m": 0.0, "sigma_yaw_deg": 0.0}}
+                                            "sigma_t_m": 0.0, "sigma_yaw_deg": 0.0,
+                                            "status": status}}
         rec.apply(Result.model_validate(res), rec.sent_at + 0.05 + 0.001 * seq)
     return rec
 
@@ -215,6 +216,9 @@ def test_summary_counts_rates_latency_and_the_verdict() -> None:
     assert f.worst_at_robot_cm == pytest.approx(
         100 * np.linalg.norm(T_last[:3, :3] @ far + T_last[:3, 3] - far))
     assert f.angle_deg == pytest.approx(0.1) and f.passed and f.frames == 8
+    assert f.status == "locked"
+    # Within bounds but not locked: a client would not draw it, so no pass.
+    assert not fused_verdict([_record(0, err_m=0.01, status="converging")]).passed
     assert convergence(recs[:4]) is None
     assert not fused_verdict(recs[:1]).passed
 

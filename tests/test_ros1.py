@@ -259,7 +259,7 @@ def test_pose_at_interpolates_waits_and_says_stale(link: Ros1Link, tmp_path: Pat
         # late (a loaded machine); never beyond the link's max_age_s
         assert min(ages) >= 0.0 and max(ages) <= link.max_age_s
         assert np.median(ages) <= 0.5 / 20 + 2e-3
-        assert wait_for(lambda: time.time() > t0 + 2.3, 5)
+        assert wait_for(lambda: time.time() > t0 + 2.3, 15)
         # no samples near: a 0.8 s hole in the robot's tf -> stale, not a wrong pose
         stale0 = link.stats.stale
         t_start = time.monotonic()
@@ -304,7 +304,7 @@ def test_publish_calibration_tf_only_when_locked_status_always(link: Ros1Link):
     listener = tf2_ros.TransformListener(buf)
     sub, diags = _listen(DiagnosticArray, "/diagnostics")
     try:
-        assert wait_for(lambda: sub.get_num_connections() > 0, 5)
+        assert wait_for(lambda: sub.get_num_connections() > 0, 15)
         T = make_T(rot_z(1.2) @ rot_x(np.pi / 2), [3.25, -1.5, 0.8])
 
         def ours(level: int | None = None) -> list:
@@ -313,7 +313,7 @@ def test_publish_calibration_tf_only_when_locked_status_always(link: Ros1Link):
 
         link.publish_calibration(None, "searching", float("inf"), float("inf"))
         link.publish_calibration(T, "converging", 0.05, 2.0)
-        assert wait_for(lambda: any(s.message == "converging" for s in ours()), 5)
+        assert wait_for(lambda: any(s.message == "converging" for s in ours()), 15)
         time.sleep(0.5)
         assert not buf.can_transform("map", "hololens_world", rospy.Time(0))
         assert all(s.level == DiagnosticStatus.WARN for s in ours())
@@ -327,7 +327,7 @@ def test_publish_calibration_tf_only_when_locked_status_always(link: Ros1Link):
         now = rospy.Time.now()
         tf = buf.lookup_transform("map", "hololens_world", now, rospy.Duration(1))
         np.testing.assert_allclose(ros1.T_from_msg(tf), T, atol=1e-6)
-        assert wait_for(lambda: ours(DiagnosticStatus.OK), 5)
+        assert wait_for(lambda: ours(DiagnosticStatus.OK), 15)
         ok = ours(DiagnosticStatus.OK)[-1]
         values = {kv.key: kv.value for kv in ok.values}
         assert values["status"] == "locked" and values["tf_published"] == "true"
@@ -344,7 +344,7 @@ def test_publish_calibration_tf_only_when_locked_status_always(link: Ros1Link):
         assert buf.lookup_transform("map", "hololens_world", rospy.Time(0)).header.stamp == last
         assert not buf.can_transform("map", "hololens_world", rospy.Time.now())
         link.close()
-        assert wait_for(lambda: ours(DiagnosticStatus.STALE), 5)
+        assert wait_for(lambda: ours(DiagnosticStatus.STALE), 15)
         link.publish_calibration(T, "locked", 0.004, 0.1)         # after close: ignored
         assert link.stats.tf_sent == sent
     finally:

@@ -571,7 +571,8 @@ def test_eight_sessions_at_5hz(server: LiveServer, ds: Dataset) -> None:
     assert all(m["type"] == "result" for m in answers), [m for m in answers
                                                          if m["type"] != "result"][:3]
     # One frame's model time, measured: the machine may be busy with other work (training).
-    detect_s = float(np.mean([m["timing"]["detect_ms"] for m in answers])) / 1e3
+    detect_s = float(np.mean([m["timing"]["detect_ms"] + m["timing"]["verify_ms"]
+                              for m in answers])) / 1e3
     counts = []
     for sent, got in results:
         msgs_ = [m for _, m in got]
