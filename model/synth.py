@@ -602,13 +602,16 @@ def make_sensor(preset: str, lut: str | Path | None = None, lens_jitter_deg: flo
     jittered: focal scale and principal point moved by about ``lens_jitter_deg`` degrees, as
     one device's lens differs from another's (about 1 degree on HoloLens 2)."""
     sens = Sensor.from_preset(preset)
+    if lut is None and lens_jitter_deg <= 0:
+        return sens
     table = sens.lut if lut is None else np.load(lut).astype(np.float32)
     if lens_jitter_deg > 0:
         rng = np.random.default_rng([seed, 2])
         t = np.tan(np.radians(lens_jitter_deg))
         scale = 1.0 + rng.normal(0, t / max(float(np.nanmax(np.abs(table[..., 0]))), 1e-3))
         table = table * scale + rng.normal(0, t, size=2).astype(np.float32)
-    return replace(sens, lut=table.astype(np.float32))
+    # No longer the preset's lens: a client must send this LUT, not the preset's name.
+    return replace(sens, lut=table.astype(np.float32), preset=None)
 
 
 def _worker_init(robot: str, sensor_preset: str, cfg_dict: dict,

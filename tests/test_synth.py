@@ -150,3 +150,5 @@ def test_arm_moves_within_its_limits_and_a_real_lens_renders(tmp_path) -> None:
         assert set(q) == set(limits)
         assert all(abs(v) <= limits[k] + 1e-6 for k, v in q.items())
     assert any(abs(joints[0][k] - joints[-1][k]) > 0.05 for k in limits)  # it moved
+    # Not the preset's lens any more: a client must send the LUT, not the preset's name.
+    assert ds.sensor.preset is None
