@@ -141,16 +141,20 @@ class PoseFitter:
 
     # -- the model in a pose ---------------------------------------------------------------------
     def _model(self, joints: dict[str, float] | None
-               ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
-        """(fine, coarse) model samples (points, normals) in the base frame."""
+               ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """Fine (points, normals, arm (M,) bool) and coarse (points, normals) model samples
+        in the base frame; ``arm`` marks the samples of links that move with the joints."""
         if joints is None:
-            return self._rigid, self._rigid_coarse
+            P, N = self._rigid
+            return (P, N, np.zeros(len(P), dtype=bool)), self._rigid_coarse
         P, N, _ = self.model.surface(joints)
-        out = []
-        for voxel in (self.cfg.model_voxel_m, self.cfg.coarse_voxel_m):
-            keep = voxel_first(P, voxel)
-            out.append((P[keep].astype(np.float64), N[keep].astype(np.float64)))
-        return out[0], out[1]
+        _, moving = self.model.link_poses(None)  # which links the joints move
+        arm = np.concatenate([np.full(len(self.model.link_points[i]), moving[i])
+                              for i in range(len(moving)) if len(self.model.link_points[i])])
+        fine = voxel_first(P, self.cfg.model_voxel_m)
+        coarse = voxel_first(P, self.cfg.coarse_voxel_m)
+        return ((P[fine].astype(np.float64), N[fine].astype(np.float64), arm[fine]),
+                (P[coarse].astype(np.float64), N[coarse].astype(np.float64)))
 
     def _arm_region(self) -> tuple[np.ndarray, float, float, float] | None:
         """(xy centre, radius, z low, z high) in the base frame, or None without an arm."""
@@ -184,7 +188,7 @@ class PoseFitter:
         cfg = self.cfg
         cloud = np.asarray(cloud, dtype=np.float64).reshape(-1, 3)
         cloud = cloud[np.isfinite(cloud).all(axis=1)]
-        (P, N), (Pc, Nc) = self._model(joints)
+        (P, N, arm_samples), (Pc, Nc) = self._model(joints)
         x0, y0, z0 = T_upright_base0[:3, 3]
         yaw0 = yaw_of(T_upright_base0[:3, :3])
         near = self._crop(cloud, T_upright_base0)
@@ -226,7 +230,7 @@ class PoseFitter:
             max(rivals) >= cfg.ambiguous_ratio * results[best][1]
         params, _, H, _ = self._icp(tree, near, P, N, params, cfg.fine_iters, cfg.fine_corr_m)
         T = _pose(*params)
-        fit = self._verify(cloud, near, tree, P, N, T, joints, H)
+        fit = self._verify(cloud, near, tree, P, N, T, joints, H, arm_samples)
         if ambiguous:
             fit.verified = False
             fit.reasons.append("heading ambiguous: turned round, the robot explains the "
@@ -329,7 +333,7 @@ class PoseFitter:
 
     def _verify(self, cloud: np.ndarray, near: np.ndarray, tree: _Nearest | None, P: np.ndarray,
                 N: np.ndarray, T: np.ndarray, joints: dict[str, float] | None,
-                H: np.ndarray) -> PoseFit:
+                H: np.ndarray, arm_samples: np.ndarray | None = None) -> PoseFit:
         cfg = self.cfg
         Pw = P @ T[:3, :3].T + T[:3, 3]
         vis = self._visible(Pw)
@@ -347,6 +351,11 @@ class PoseFitter:
         if len(q):
             diff, hit = self._along_rays(cloud, np.concatenate([q, S]))
             d_model, d_arm = diff[: len(q)][hit[: len(q)]], diff[len(q):][hit[len(q):]]
+            if not shoulder and arm_samples is not None:
+                # With joints the arm is in the model: its own measured rays are the evidence
+                # that breaks the Husky's front-back symmetry.
+                arm_vis = arm_samples[vis]
+                d_arm = diff[: len(q)][hit[: len(q)] & arm_vis]
             measured = len(d_model)
             covered = int(np.sum(np.abs(d_model) < cfg.on_surface_m))
             through = int(np.sum(d_model > cfg.through_m))
@@ -389,6 +398,9 @@ class PoseFitter:
             reasons.append(f"rmse {rmse:.3f} > {cfg.max_rmse_m}")
         if seen_through > cfg.max_seen_through:
             reasons.append(f"seen through {seen_through:.2f} > {cfg.max_seen_through}")
+        if arm_samples is not None and joints is not None and arm_measured < cfg.min_arm_points:
+            reasons.append(f"the arm is not in view ({arm_measured} rays): the heading is "
+                           "ambiguous")
         if shoulder and arm_measured < cfg.min_arm_points:
             # The Husky alone is nearly symmetric: with its arm out of view the heading is a
             # guess, and a backwards robot is never a correct answer (ROBOT.md).
