@@ -25,12 +25,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle, yaw_of
 from robocal.model.dataset import Dataset
 from robocal.model.detector import Detector
-from robocal.model.refine import PoseFitter
+from robocal.model.refine import PoseFitter, _Nearest
 from robocal.model.robot_model import load_robot_model
 
 
@@ -54,7 +53,7 @@ def main() -> None:
     ds = Dataset(args.data)
 
     def own(near, T0):
-        tree = cKDTree(near)
+        tree = _Nearest(near)
         x = np.array([*T0[:3, 3], yaw_of(T0[:3, :3])])
         x, _, _, _ = fitter._icp(tree, near, P, N, x, cfg.coarse_iters, cfg.coarse_corr_m)
         x, _, _, _ = fitter._icp(tree, near, P, N, x, cfg.fine_iters, cfg.fine_corr_m)
