@@ -223,3 +223,18 @@ def test_server_layers() -> None:
                      "robocal.server.health", "robocal.server.runtime"):
             assert high not in seen, (low, high)
     assert not {"fastapi", "starlette", "uvicorn"} & third_party("robocal.server.service")
+
+
+def test_one_import_root_from_outside_the_checkout(tmp_path) -> None:
+    """Installed, robocal is the only top-level package: another project's `model` or
+    `server` cannot collide with ours."""
+    import subprocess
+    import sys
+
+    code = ("import importlib.util as u, robocal.server, robocal.wire, robocal.model.refine;"
+            "print([m for m in ('server', 'model', 'client_sim', 'labeler', 'wire', 'geometry')"
+            " if u.find_spec(m) is not None])")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
