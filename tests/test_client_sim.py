@@ -257,7 +257,9 @@ def test_replayed_session_against_a_real_server(server, two_sequences: Path) -> 
     scored = [r for r in answered if r.verified]
     assert scored and all(r.frame_err is not None for r in scored)
     assert all((r.fused_err is not None) == (r.fused_status != "searching") for r in scored)
-    assert all(r.frame_err.at_robot_m < 0.05 for r in scored)
+    # A verified detection is the refined pose: millimetres from the truth; the frame's own
+    # T_map_world adds the robot's simulated localisation noise (2 cm, 0.5 deg per frame).
+    assert all(r.det_err_m < 0.02 and r.frame_err.at_robot_m < 0.1 for r in scored)
     # The fused estimate restarted with the second sequence.
     second = [r for r in scored if r.sequence == recs[-1].sequence]
     assert all(r.fused_frames <= 3 for r in second)
