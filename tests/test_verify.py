@@ -169,3 +169,23 @@ def test_profile_of_ones_own_robot_gets_its_model(tmp_path: Path, profile) -> No
     assert (tmp_path / "my_robot.model.npz").exists() and rm.joint_names() == []
     P, _, _ = rm.surface(None)
     assert P[:, 2].max() < 0.6  # no arm
+
+
+def test_a_real_robot_free_frame_the_detector_fires_on_does_not_verify(fitter) -> None:
+    """Real depth (TUM fr1_plant, tests/data/README.md): the detector's most confident false
+    detection there (0.999) fails verification, at every detection it gives."""
+    from robocal.geometry.sensors import Sensor
+    from robocal.geometry.transforms import transform_points
+    from robocal.geometry.upright import T_world_upright
+
+    z = np.load(Path(__file__).parent / "data" / "tum_fr1_plant_one_frame.npz")
+    K = z["K"]
+    sensor = Sensor.from_intrinsics(640, 480, K[0, 0], K[1, 1], K[0, 2], K[1, 2],
+                                    depth_kind="planar")
+    T_wc = z["cam2world"].astype(np.float64)
+    T_wu = T_world_upright(T_wc, z["world_up"])
+    pts = transform_points(inv_T(T_wu) @ T_wc, sensor.points(z["depth_mm"])).astype(np.float32)
+    dets = Detector.load().detect(pts)
+    assert dets and dets[0].score > 0.9  # the detector alone is fooled
+    for d in dets:
+        assert not fitter.fit(pts, d.T_upright_base).verified
