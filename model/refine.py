@@ -200,10 +200,21 @@ class PoseFitter:
         starts = [yaw0 + k * np.pi / 4 for k in (0, 4, 1, -1, 2, -2, 3, -3)][: cfg.starts]
         lo, hi = cfg.coarse_corr_m
         mid = hi + (lo - hi) * 0.6  # where the short first rounds of the other starts end
-        results = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]), cfg.coarse_iters,
-                             (lo, hi)) for y in starts[:2]]
+        results = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, yaw0]),
+                             cfg.coarse_iters, (lo, hi))]
+        first = results[0]
+        # The detector's heading explains the surface and something stands above the arm's
+        # mount there (so it is not the Husky turned round): the turn-round need not be tried.
+        # With joints the arm is in the model, and the ambiguity test below needs the rival.
+        settled = joints is None and self.arm_region is not None and \
+            first[1] / max(first[3], 1) >= cfg.good_enough and \
+            self._arm_count(near, _pose(*first[0])) >= cfg.min_arm_points
+        if not settled and len(starts) > 1:
+            results.append(self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, starts[1]]),
+                                     cfg.coarse_iters, (lo, hi)))
         # The detector's heading or its flip explains the surface: no need to look round.
-        if max(r[1] / max(r[3], 1) for r in results) < cfg.good_enough and len(starts) > 2:
+        if not settled and max(r[1] / max(r[3], 1) for r in results) < cfg.good_enough \
+                and len(starts) > 2:
             # Successive halving: every other heading a few iterations, the best two on.
             short = cfg.coarse_iters // 3
             others = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]), short, (lo, mid))
@@ -235,7 +246,7 @@ class PoseFitter:
             fit.verified = False
             fit.reasons.append("heading ambiguous: turned round, the robot explains the "
                                "surface as well")
-        fit.starts = len(starts)
+        fit.starts = len(results)
         fit.flipped = best == 1
         return fit
 
