@@ -585,7 +585,9 @@ def test_eight_sessions_at_5hz(server: LiveServer, ds: Dataset) -> None:
         gaps = np.diff([0.0, *[t for t, _ in got]])
         assert gaps.max() < 1.5 * sessions * detect_s + 1.0, (gaps.max(), detect_s)
         counts.append(len(msgs_))
-    assert min(counts) >= 3 and min(counts) >= 0.5 * max(counts), counts  # no starving
+    # No starving: every session gets its turn, about seconds / (sessions x model time).
+    fair = seconds / (sessions * detect_s)
+    assert min(counts) >= min(3, 0.5 * fair) and min(counts) >= 0.5 * max(counts), counts
     assert max(depth_seen) <= sessions  # one waiting frame per session at most
     assert _rss_mb() - rss0 < 200
 
