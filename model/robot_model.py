@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robocal.geometry.transforms import make_T, rpy_to_R
+from robocal.geometry.transforms import axis_angle_to_R, make_T, rpy_to_R
 from robocal.model.profiles import BUILTIN_DIR, RobotProfile
 
 SPACING_M = 0.015  # surface sample spacing: finer than the sensor's footprint at 1 m
@@ -131,16 +131,10 @@ class RobotModel:
 
 def _joint_motion(j: Joint, q: float) -> np.ndarray:
     if j.kind in ("revolute", "continuous"):
-        return make_T(_axis_angle(j.axis, q), (0.0, 0.0, 0.0))
+        return make_T(axis_angle_to_R(j.axis, q), (0.0, 0.0, 0.0))
     if j.kind == "prismatic":
         return make_T(np.eye(3), j.axis * q)
     return np.eye(4)
-
-
-def _axis_angle(axis: np.ndarray, q: float) -> np.ndarray:
-    a = axis / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(q) * K + (1 - np.cos(q)) * K @ K
 
 
 def _numbers(text: str) -> list[float]:

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle
+from robocal.geometry.transforms import axis_angle_to_R, inv_T, make_T, rot_z, wrap_angle
 
 # Prior noise of the two kinds of observation, which only weigh them against each other in
 # the refinement: a detection's robot position (m) and its heading (rad).
@@ -57,9 +57,7 @@ def R_level(world_up: Sequence[float]) -> np.ndarray:
     s, c = np.linalg.norm(v), float(np.dot(up, z))
     if s < 1e-12:
         return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])  # up = -z: half turn about x
-    k = v / s
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * K + (1 - c) * K @ K  # Rodrigues
+    return axis_angle_to_R(v, np.arctan2(s, c))
 
 
 @dataclass(frozen=True)

@@ -108,3 +108,11 @@ def test_detection_to_world_and_back_recovers_the_truth():
         np.testing.assert_allclose(center_w2, center_w, atol=1e-9)
     with pytest.raises(ValueError, match="3-vector"):
         detection_to_world(np.eye(4), np.eye(4), np.zeros(3), np.zeros(2))
+
+
+def test_axis_angle_matches_the_elementary_rotations() -> None:
+    from robocal.geometry.transforms import axis_angle_to_R, rot_x, rot_z
+
+    for a in (-2.5, -0.3, 0.0, 0.7, 3.1):
+        np.testing.assert_allclose(axis_angle_to_R([0, 0, 2.0], a), rot_z(a), atol=1e-12)
+        np.testing.assert_allclose(axis_angle_to_R([1.0, 0, 0], a), rot_x(a), atol=1e-12)

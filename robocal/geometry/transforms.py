@@ -100,6 +100,15 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
+def axis_angle_to_R(axis: Sequence[float] | np.ndarray, angle: float) -> np.ndarray:
+    """(3,3) rotation by ``angle`` (rad, right-handed) about ``axis`` (any length > 0):
+    Rodrigues' formula."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
 def rpy_to_R(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """URDF convention: R = Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
     return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
