@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robocal.geometry.transforms import T_from_list, T_to_list, rotation_angle_deg
+from robocal.geometry.transforms import T_from_list, T_to_list
+from robocal.relay.standin import calibration_error as _err
 from tests.test_ros1 import RosCore, player, ros_master
 
 pytestmark = [pytest.mark.slow,
@@ -32,13 +33,6 @@ OFFSET_S = 4.0          # the headset's UTC is 4 s behind the robot's clock
 LEAD_S = 1.0            # trajectory starts this long before (first frame - OFFSET_S)
 GAP = (12, 16)          # the robot's tf is lost around frames 12..16 (scenario 5 Hz)
 WORLD = "hololens_world"
-
-
-def _err(T: np.ndarray | None, ref: np.ndarray) -> tuple[float, float]:
-    if T is None:
-        return float("inf"), float("inf")
-    D = np.linalg.inv(ref) @ T
-    return float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D[:3, :3])
 
 
 @pytest.fixture(scope="module")

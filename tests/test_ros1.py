@@ -26,10 +26,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robocal.geometry.transforms import make_T, rot_x, rot_z, rotation_angle_deg
+from robocal.geometry.transforms import make_T, rot_x, rot_z
 from robocal.relay import ros1
 from robocal.relay.robot import RobotLink
 from robocal.relay.ros1 import Ros1Link, T_from_xyz_quat, T_to_xyz_quat, Trajectory
+from robocal.relay.standin import calibration_error as pose_error
 
 SPEED = 0.5             # m/s
 RADIUS = 2.0            # m: the robot drives an arc
@@ -160,11 +161,6 @@ def arc_trajectory(duration: float, hz: float = 200.0) -> Trajectory:
     t = np.arange(0.0, duration + 1e-9, 1.0 / hz)
     return Trajectory(t, np.stack([arc_truth(s) for s in t]), JOINTS,
                       np.stack([joints_truth(s) for s in t]))
-
-
-def pose_error(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-    return (float(np.linalg.norm(T[:3, 3] - T_true[:3, 3])),
-            rotation_angle_deg(T[:3, :3].T @ T_true[:3, :3]))
 
 
 def wait_for(pred, timeout: float) -> bool:  # noqa: ANN001
