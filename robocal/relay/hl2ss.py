@@ -287,9 +287,9 @@ class LongThrowClient:
             if size > MAX_PAYLOAD:
                 raise Hl2ssError(f"payload size {size} in a packet header: not hl2ss")
             rest = _recv_exact(self._sock, size + POSE_BYTES)
-        except (TimeoutError, OSError) as e:
-            if isinstance(e, Hl2ssError):
-                raise
+        except Hl2ssError:
+            raise
+        except OSError as e:            # a timeout included
             raise Hl2ssError(f"headset stream: {e}") from e
         return unpack_packet(header + rest, MODE_DATA_POSE)
 
@@ -316,9 +316,9 @@ def _query(host: str, port: int, timeout: float, request: bytes, n: int, what: s
     try:
         sock.sendall(request)
         return _recv_exact(sock, n)
+    except Hl2ssError:
+        raise
     except OSError as e:
-        if isinstance(e, Hl2ssError):
-            raise
         raise Hl2ssError(f"{what}: {e}") from e
     finally:
         sock.close()

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import argparse
 import bisect
-import math
 import os
 import sys
 import threading
@@ -57,6 +56,7 @@ from typing import Any
 import numpy as np
 
 from robocal.errors import UsageError
+from robocal.geometry.transforms import inv_T, make_T, rot_z
 from robocal.relay.robot import R_from_quat, RobotPose, interpolate_T, quat_from_R
 
 #: Where ROS 1's Python packages are when they are not on the path: Debian's packages, then a
@@ -141,10 +141,7 @@ def T_to_xyz_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def T_from_xyz_quat(xyz: Any, quat_xyzw: Any) -> np.ndarray:
     x, y, z, w = (float(v) for v in quat_xyzw)
-    T = np.eye(4)
-    T[:3, :3] = R_from_quat(np.array([w, x, y, z]))
-    T[:3, 3] = [float(v) for v in xyz]
-    return T
+    return make_T(R_from_quat(np.array([w, x, y, z])), [float(v) for v in xyz])
 
 
 def transform_msg(T: np.ndarray, parent: str, child: str, stamp: Any) -> Any:
@@ -546,7 +543,7 @@ def play(traj: Trajectory, t0: float, rate_hz: float = 50.0, odom_rate_hz: float
     from sensor_msgs.msg import JointState
 
     T_mo = np.eye(4) if T_map_odom is None else np.asarray(T_map_odom, np.float64)
-    T_om = np.linalg.inv(T_mo)
+    T_om = inv_T(T_mo)
     br = tf2_ros.TransformBroadcaster()
     jpub = rospy.Publisher("joint_states", JointState, queue_size=100)
     end = t0 + float(traj.t[-1]) + hold_s
@@ -601,9 +598,7 @@ def _main(argv: list[str] | None = None) -> int:
 
     t0 = a.t0 if a.t0 is not None else rospy.get_time() + a.lead
     x, y, yaw = a.odom_offset
-    T_mo = np.eye(4)
-    T_mo[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
-    T_mo[:2, 3] = [x, y]
+    T_mo = make_T(rot_z(yaw), [x, y, 0.0])
     print(f"playing t0={t0:.6f}", flush=True)
     play(traj, t0, a.rate, a.odom_rate, gaps=[tuple(g) for g in a.gap], T_map_odom=T_mo,
          hold_s=a.hold)
