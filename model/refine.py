@@ -34,8 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from robocal.geometry.transforms import make_T, rot_z, wrap_angle, yaw_of
-from robocal.model.robot_model import RobotModel, voxel_first
+from robocal.geometry.transforms import make_T, rot_z, transform_points, wrap_angle, yaw_of
+from robocal.model.robot_model import Joint, RobotModel, voxel_first
 
 
 @dataclass(frozen=True)
@@ -136,8 +136,15 @@ class PoseFitter:
         self.box_max = np.asarray(box_max if box_max is not None else Pa.max(axis=0))
         # Where the arm must stand whatever its joints: the links right above its mount (the
         # shoulder, which turns about the vertical only), as a vertical cylinder.
-        self.arm_region = self._arm_region()
-        self._shoulder = self._shoulder_points()
+        poses, moving = model.link_poses(None)
+        first = next((j for j in model.joints if moving[j.child] and not moving[j.parent]),
+                     None)  # the arm's first movable joint
+        self.arm_region = self._arm_region(poses, first)
+        self._shoulder = self._shoulder_points(poses, first)
+        # Which of surface(joints)'s samples belong to links the joints move (the arm): the
+        # same for every joints, so once here.
+        self._arm_mask = np.concatenate([np.full(len(p), m) for p, m in
+                                         zip(model.link_points, moving, strict=True) if len(p)])
 
     # -- the model in a pose ---------------------------------------------------------------------
     def _model(self, joints: dict[str, float] | None
@@ -148,22 +155,18 @@ class PoseFitter:
             P, N = self._rigid
             return (P, N, np.zeros(len(P), dtype=bool)), self._rigid_coarse
         P, N, _ = self.model.surface(joints)
-        _, moving = self.model.link_poses(None)  # which links the joints move
-        arm = np.concatenate([np.full(len(self.model.link_points[i]), moving[i])
-                              for i in range(len(moving)) if len(self.model.link_points[i])])
+        arm = self._arm_mask
         fine = voxel_first(P, self.cfg.model_voxel_m)
         coarse = voxel_first(P, self.cfg.coarse_voxel_m)
         return ((P[fine].astype(np.float64), N[fine].astype(np.float64), arm[fine]),
                 (P[coarse].astype(np.float64), N[coarse].astype(np.float64)))
 
-    def _arm_region(self) -> tuple[np.ndarray, float, float, float] | None:
+    @staticmethod
+    def _arm_region(poses: list[np.ndarray | None], j: Joint | None
+                    ) -> tuple[np.ndarray, float, float, float] | None:
         """(xy centre, radius, z low, z high) in the base frame, or None without an arm."""
-        poses, moving = self.model.link_poses(None)
-        first_moving = [j for j in self.model.joints
-                        if moving[j.child] and not moving[j.parent]]
-        if not first_moving:
+        if j is None:
             return None
-        j = first_moving[0]
         T_joint = poses[j.parent] @ j.T_parent_joint  # the first movable joint, in the base
         # The shoulder: from the first joint up to the second joint's height (link 1 of the
         # iiwa, 0.2 m), within 0.12 m of the axis.
@@ -171,14 +174,12 @@ class PoseFitter:
         z0 = float(T_joint[2, 3])
         return centre, 0.12, z0 + 0.03, z0 + 0.30
 
-    def _shoulder_points(self) -> np.ndarray | None:
+    def _shoulder_points(self, poses: list[np.ndarray | None], j: Joint | None
+                         ) -> np.ndarray | None:
         """(K,3) base-frame samples of the first moving link (at its default angle), or None."""
-        poses, moving = self.model.link_poses(None)
-        first = [j.child for j in self.model.joints if moving[j.child] and not moving[j.parent]]
-        if not first or len(self.model.link_points[first[0]]) == 0:
+        if j is None or len(self.model.link_points[j.child]) == 0:
             return None
-        T = poses[first[0]]
-        P = self.model.link_points[first[0]].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        P = transform_points(poses[j.child], self.model.link_points[j.child].astype(np.float64))
         return P[voxel_first(P, self.cfg.model_voxel_m)]
 
     # -- the fit -------------------------------------------------------------------------------
@@ -241,7 +242,7 @@ class PoseFitter:
             max(rivals) >= cfg.ambiguous_ratio * results[best][1]
         params, _, H, _ = self._icp(tree, near, P, N, params, cfg.fine_iters, cfg.fine_corr_m)
         T = _pose(*params)
-        fit = self._verify(cloud, near, tree, P, N, T, joints, H, arm_samples)
+        fit = self._verify(cloud, near, P, N, T, joints, H, arm_samples)
         if ambiguous:
             fit.verified = False
             fit.reasons.append("heading ambiguous: turned round, the robot explains the "
@@ -336,13 +337,12 @@ class PoseFitter:
         if self.arm_region is None:
             return 0
         centre, radius, z_lo, z_hi = self.arm_region
-        Tinv_R = T[:3, :3].T
-        local = (cloud - T[:3, 3]) @ Tinv_R.T
+        local = (cloud - T[:3, 3]) @ T[:3, :3]  # base frame: R^T (p - t)
         d = local[:, :2] - centre
         m = ((d * d).sum(axis=1) < radius * radius) & (local[:, 2] > z_lo) & (local[:, 2] < z_hi)
         return int(m.sum())
 
-    def _verify(self, cloud: np.ndarray, near: np.ndarray, tree: _Nearest | None, P: np.ndarray,
+    def _verify(self, cloud: np.ndarray, near: np.ndarray, P: np.ndarray,
                 N: np.ndarray, T: np.ndarray, joints: dict[str, float] | None,
                 H: np.ndarray, arm_samples: np.ndarray | None = None) -> PoseFit:
         cfg = self.cfg

@@ -84,7 +84,7 @@ def test_model_at_the_truth_explains_the_depth(arm_moving: Dataset, fitter: Pose
     for fid in arm_moving.ids:
         pts, T_true, joints = truth_upright(arm_moving, fid)
         P, N, arm = fitter._model(joints)[0]
-        fit = fitter._verify(pts, fitter._crop(pts, T_true), None, P, N, T_true, joints,
+        fit = fitter._verify(pts, fitter._crop(pts, T_true), P, N, T_true, joints,
                              np.eye(4), arm)
         assert fit.coverage > 0.7 and fit.inlier_frac > 0.9 and fit.rmse_m < 0.006, fid
         assert fit.seen_through < 0.05 and fit.verified, fit.reasons
