@@ -89,6 +89,15 @@ class PoseFit:
     reasons: list[str] = field(default_factory=list)  # why verification failed
 
     @property
+    def sigma_pos_m(self) -> float:
+        """One-sigma horizontal position uncertainty, per axis."""
+        return float(np.sqrt(max((self.cov[0, 0] + self.cov[1, 1]) / 2, 0.0)))
+
+    @property
+    def sigma_yaw_rad(self) -> float:
+        return float(np.sqrt(max(self.cov[3, 3], 0.0)))
+
+    @property
     def fit_dict(self) -> dict[str, float]:
         return {"rmse_m": self.rmse_m, "inlier_frac": self.inlier_frac,
                 "coverage": self.coverage}

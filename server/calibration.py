@@ -193,11 +193,14 @@ class SessionCalibration:
 
     def __init__(self, world_up: Sequence[float], window: int = 300, yaw_tol_deg: float = 10.0,
                  pos_tol_m: float = 0.3, search_min: int = 3, lock_min: int = 10,
-                 lock_sigma_t_m: float = 0.01, lock_sigma_yaw_deg: float = 0.3) -> None:
+                 lock_sigma_t_m: float = 0.01, lock_sigma_yaw_deg: float = 0.3,
+                 loc_sigma_m: float = 0.0, loc_sigma_yaw_deg: float = 0.0) -> None:
         self.world_up = np.asarray(world_up, dtype=np.float64)
         self.yaw_tol_deg, self.pos_tol_m = yaw_tol_deg, pos_tol_m
         self.search_min, self.lock_min = search_min, lock_min
         self.lock_sigma_t_m, self.lock_sigma_yaw_deg = lock_sigma_t_m, lock_sigma_yaw_deg
+        # The robot's localisation noise per frame, added to each detection's own uncertainty.
+        self.loc_sigma_m, self.loc_sigma_yaw_rad = loc_sigma_m, np.radians(loc_sigma_yaw_deg)
         self._T_map_base: deque[np.ndarray] = deque(maxlen=window)
         self._T_world_base: deque[np.ndarray] = deque(maxlen=window)
         self._sigma: deque[tuple[float, float]] = deque(maxlen=window)
@@ -209,10 +212,12 @@ class SessionCalibration:
     def add(self, T_map_base: np.ndarray, T_world_base: np.ndarray,
             sigma_pos_m: float = SIGMA_POS_M, sigma_yaw_rad: float = SIGMA_YAW_RAD
             ) -> np.ndarray:
-        """Add a verified frame's observation and its uncertainty; returns its T_map_world."""
+        """Add a verified frame's observation and its detection's uncertainty (the robot's
+        localisation noise is added here); returns its T_map_world."""
         self._T_map_base.append(np.asarray(T_map_base, dtype=np.float64))
         self._T_world_base.append(np.asarray(T_world_base, dtype=np.float64))
-        self._sigma.append((float(sigma_pos_m), float(sigma_yaw_rad)))
+        self._sigma.append((float(np.hypot(sigma_pos_m, self.loc_sigma_m)),
+                            float(np.hypot(sigma_yaw_rad, self.loc_sigma_yaw_rad))))
         self._fused = None
         return frame_T_map_world(T_map_base, T_world_base)
 

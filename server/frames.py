@@ -79,14 +79,15 @@ class FramePath:
                                   yaw_tol_deg=s.inlier_yaw_deg, pos_tol_m=s.inlier_pos_m,
                                   search_min=s.search_min_frames, lock_min=s.lock_min_frames,
                                   lock_sigma_t_m=s.lock_sigma_t_m,
-                                  lock_sigma_yaw_deg=s.lock_sigma_yaw_deg)
+                                  lock_sigma_yaw_deg=s.lock_sigma_yaw_deg,
+                                  loc_sigma_m=s.loc_sigma_m,
+                                  loc_sigma_yaw_deg=s.loc_sigma_yaw_deg)
 
     def answer(self, ticket: Ticket, inference: Inference, cal: SessionCalibration,
                dropped: int) -> Result:
         """The Result of an answered frame; its latencies observed, its detections recorded."""
-        s = self.settings
-        result = make_result(inference, ticket.t_received, cal, s.calibration_min_score,
-                             dropped, s.loc_sigma_m, s.loc_sigma_yaw_deg)
+        result = make_result(inference, ticket.t_received, cal,
+                             self.settings.calibration_min_score, dropped)
         if ticket.record is not None:
             self.recorder.propose(ticket.record, result.detections)
         m = self.metrics

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from robocal.geometry.transforms import T_to_list
+from robocal.geometry.transforms import T_to_list, inv_T, transform_points
 from robocal.geometry.upright import detection_to_world
 from robocal.server.calibration import SessionCalibration
 from robocal.server.prep import UprightCloud
@@ -52,23 +52,20 @@ def world_detections(cloud: UprightCloud, found: Sequence[Any], fits: Sequence[A
         f = fits[k] if k < len(fits) else None
         T_ub = d.T_upright_base if f is None else f.T_upright_base
         # The box keeps its offset from the base: it moves with the refined pose.
-        center_u = T_ub[:3, :3] @ (d.T_upright_base[:3, :3].T
-                                   @ (d.box[:3] - d.T_upright_base[:3, 3])) + T_ub[:3, 3]
+        center_u = transform_points(T_ub @ inv_T(d.T_upright_base), d.box[None, :3])[0]
         T_world_base, center = detection_to_world(cloud.T_world_upright, T_ub, center_u,
                                                   d.box[3:6])
         msg = Detection(score=float(d.score), center=center.tolist(),
                         size=[float(x) for x in d.box[3:6]], T_world_base=T_to_list(T_world_base),
                         verified=bool(f is not None and f.verified),
                         fit=None if f is None else Fit(**f.fit_dict))
-        sp = float(np.sqrt(max((f.cov[0, 0] + f.cov[1, 1]) / 2, 0.0))) if f is not None else 1.0
-        sy = float(np.sqrt(max(f.cov[3, 3], 0.0))) if f is not None else 1.0
-        out.append(WorldDetection(msg, T_world_base, sp, sy))
+        out.append(WorldDetection(msg, T_world_base, 1.0 if f is None else f.sigma_pos_m,
+                                  1.0 if f is None else f.sigma_yaw_rad))
     return out
 
 
 def frame_calibration(cloud: UprightCloud, found: Sequence[WorldDetection],
-                      cal: SessionCalibration, min_score: float, loc_sigma_m: float = 0.02,
-                      loc_sigma_yaw_rad: float = np.radians(0.5)) -> Calibration | None:
+                      cal: SessionCalibration, min_score: float) -> Calibration | None:
     """This frame's calibration and the session's fused one; None without T_map_base.
 
     Only the best *verified* detection (scoring at least ``min_score``) calibrates, weighed by
@@ -81,9 +78,8 @@ def frame_calibration(cloud: UprightCloud, found: Sequence[WorldDetection],
     frame_cal = None
     best = next((d for d in found if d.msg.verified and d.msg.score >= min_score), None)
     if best is not None:
-        T_map_world = cal.add(cloud.T_map_base, best.T_world_base,
-                              float(np.hypot(best.sigma_pos_m, loc_sigma_m)),
-                              float(np.hypot(best.sigma_yaw_rad, loc_sigma_yaw_rad)))
+        T_map_world = cal.add(cloud.T_map_base, best.T_world_base, best.sigma_pos_m,
+                              best.sigma_yaw_rad)
         frame_cal = FrameCalibration(T_map_world=T_to_list(T_map_world))
     est = cal.fused
     status = cal.status
@@ -102,14 +98,12 @@ def frame_calibration(cloud: UprightCloud, found: Sequence[WorldDetection],
 
 
 def make_result(inference: Inference, t_received: float, cal: SessionCalibration,
-                min_score: float, dropped: int, loc_sigma_m: float = 0.02,
-                loc_sigma_yaw_deg: float = 0.5) -> Result:
+                min_score: float, dropped: int) -> Result:
     """The Result of one frame. ``t_received``: perf_counter when its message arrived (the
     start of total_ms); ``dropped``: frames of the session replaced since its last result."""
     cloud: UprightCloud = inference.prepared
     found = world_detections(cloud, inference.detections, inference.fits)
-    calibration = frame_calibration(cloud, found, cal, min_score, loc_sigma_m,
-                                    np.radians(loc_sigma_yaw_deg))
+    calibration = frame_calibration(cloud, found, cal, min_score)
     total_s = time.perf_counter() - t_received
     timing = Timing(queue_ms=inference.queue_s * 1e3, decode_ms=inference.decode_s * 1e3,
                     detect_ms=inference.detect_s * 1e3, total_ms=total_s * 1e3,
