@@ -36,8 +36,7 @@ class Service:
         self.settings = settings
         self.metrics = metrics
         self.loaded = False  # loaded and warmed up
-        self.failure: str | None = None  # why it failed to load ("Type: message")
-        self.failure_exc: BaseException | None = None
+        self.failure_exc: BaseException | None = None  # why it failed to load
         self.detector: Any = None
         self.fitter: Any = None  # model.refine.PoseFitter, loaded with the detector
         self.model_info: ModelInfo | None = None
@@ -118,8 +117,13 @@ class Service:
                  self.settings.max_wait_ms)
 
     def _set_failed(self, e: BaseException) -> None:
-        self.failure = f"{type(e).__name__}: {e}"
         self.failure_exc = e
+
+    @property
+    def failure(self) -> str | None:
+        """Why the model failed to load ("Type: message"); None unless it did."""
+        e = self.failure_exc
+        return None if e is None else f"{type(e).__name__}: {e}"
 
     # -- running frames -----------------------------------------------------------------------
 
