@@ -34,6 +34,7 @@ from pydantic import ValidationError
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
 from robocal.geometry.sensors import Sensor
+from robocal.geometry.upright import HOLOLENS_WORLD_UP
 from robocal.server.auth import bearer_token, token_ok
 from robocal.server.prep import check_frame, resolve_sensor, resolve_world_up
 from robocal.server.runtime import SERVER_NAME, Runtime, get_runtime
@@ -370,7 +371,7 @@ async def _handshake(ws: WebSocket, runtime: Runtime, session_id: str, slog: Ses
         if hello.protocol != PROTOCOL_VERSION:
             raise ValueError(f"protocol {hello.protocol} is not supported; this server "
                              f"speaks {PROTOCOL_VERSION}")
-        world_up = resolve_world_up(hello.world_up, (0.0, 1.0, 0.0))
+        world_up = resolve_world_up(hello.world_up, HOLOLENS_WORLD_UP)
         sensor = None
         if hello.sensor is not None:
             sensor = await runtime.service.run_in_pool(resolve_sensor, hello.sensor,
