@@ -190,33 +190,35 @@ def compute_metrics(results: list[FrameResult], center_base: np.ndarray) -> Metr
     )
 
 
-def evaluate(data: str | Path, checkpoint: str | Path | None = None, device: str = "auto",
-             min_points: int = 100, limit: int | None = None, progress=None) -> Metrics:
-    """Run the detector over every usable frame of a dataset and score it."""
-    from robocal.model.detector import Detector
-
-    det = Detector.load(checkpoint, device=device)
-    ds = Dataset(data)
-    results = []
-    ids = ds.ids[:limit] if limit else ds.ids
-    for fid in ids:
+def _scored_frames(det, ds: Dataset, min_points: int, limit: int | None, progress=None):
+    """Each usable frame's label, upright sample, detections and detector FrameResult."""
+    for fid in ds.ids[:limit] if limit else ds.ids:
         label = ds.label(fid)
         if label is None or not label.usable:
             continue
         frame = ds.frame(fid)
         # timed as the server runs it: depth -> points -> upright frame -> detect
         t0 = time.perf_counter()
-        sample = ds.sample(fid, frame=frame)
+        sample = ds.sample(fid, frame=frame, label=label)
         dets = det.detect(sample.points)
         latency = 1000 * (time.perf_counter() - t0)
         hard = np.array([points_in_box(sample.points, b).sum() < min_points
                          for b in sample.boxes], dtype=bool)
-        results.append(FrameResult(
+        yield label, sample, dets, FrameResult(
             boxes=np.array([d.box for d in dets]).reshape(-1, 7),
             scores=np.array([d.score for d in dets]), gt=sample.boxes, gt_hard=hard,
-            latency_ms=latency))
+            latency_ms=latency)
         if progress:
             progress(1)
+
+
+def evaluate(data: str | Path, checkpoint: str | Path | None = None, device: str = "auto",
+             min_points: int = 100, limit: int | None = None, progress=None) -> Metrics:
+    """Run the detector over every usable frame of a dataset and score it."""
+    from robocal.model.detector import Detector
+
+    det = Detector.load(checkpoint, device=device)
+    results = [r for *_, r in _scored_frames(det, Dataset(data), min_points, limit, progress)]
     return compute_metrics(results, det.profile.box_center_base)
 
 
@@ -257,7 +259,6 @@ class FitEvaluation:
     fit_ms_median: float
     fit_ms_p90: float
     fp_verified_frames: int  # empty frames with any verified detection
-    robot_frames_verified: int  # robot frames whose best verified detection matches (IoU 0.25)
     joints: bool  # whether the arm's joint positions were given to the fit
 
     def table(self) -> str:
@@ -305,20 +306,10 @@ def evaluate_fit(data: str | Path, checkpoint: str | Path | None = None, device:
     det = Detector.load(checkpoint, device=device)
     prof = det.profile
     fitter = PoseFitter(load_robot_model(prof), box_min=prof.box_min, box_max=prof.box_max)
-    ds = Dataset(data)
     raw, ver, fit_ms = [], [], []
     fp_verified = 0
-    ids = ds.ids[:limit] if limit else ds.ids
-    for fid in ids:
-        label = ds.label(fid)
-        if label is None or not label.usable:
-            continue
-        t0 = time.perf_counter()  # timed as evaluate() times it
-        sample = ds.sample(fid, label=label)
-        dets = det.detect(sample.points)
-        latency = 1000 * (time.perf_counter() - t0)
-        hard = np.array([points_in_box(sample.points, b).sum() < min_points
-                         for b in sample.boxes], dtype=bool)
+    for label, sample, dets, res in _scored_frames(det, Dataset(data), min_points, limit,
+                                                   progress):
         q = label.extra.get("joints") if joints else None
         t0 = time.perf_counter()
         fits = [fitter.fit(sample.points, d.T_upright_base, q) for d in dets[:top_k]]
@@ -328,17 +319,11 @@ def evaluate_fit(data: str | Path, checkpoint: str | Path | None = None, device:
         vscores = [d.score for d, f in zip(dets, fits, strict=False) if f.verified]
         if len(sample.boxes) == 0 and vboxes:
             fp_verified += 1
-        raw.append(FrameResult(boxes=np.array([d.box for d in dets]).reshape(-1, 7),
-                               scores=np.array([d.score for d in dets]), gt=sample.boxes,
-                               gt_hard=hard, latency_ms=latency))
+        raw.append(res)
         ver.append(FrameResult(boxes=np.array(vboxes).reshape(-1, 7), scores=np.array(vscores),
-                               gt=sample.boxes, gt_hard=hard))
-        if progress:
-            progress(1)
+                               gt=sample.boxes, gt_hard=res.gt_hard))
     vm = compute_metrics(ver, prof.box_center_base)
     return FitEvaluation(detector=compute_metrics(raw, prof.box_center_base), verified=vm,
                          fit_ms_median=float(np.median(fit_ms)) if fit_ms else float("nan"),
                          fit_ms_p90=float(np.percentile(fit_ms, 90)) if fit_ms else float("nan"),
-                         fp_verified_frames=fp_verified,
-                         robot_frames_verified=int(round(vm.top1_recall * vm.robot_frames))
-                         if np.isfinite(vm.top1_recall) else 0, joints=joints)
+                         fp_verified_frames=fp_verified, joints=joints)
