@@ -64,6 +64,20 @@ def world_detections(cloud: UprightCloud, found: Sequence[Any], fits: Sequence[A
     return out
 
 
+def fused_of(cal: SessionCalibration) -> Fused:
+    """The session's fused calibration as the protocol's ``Fused``: no T_map_world while
+    searching; with nothing fused yet, finite sentinels for the unbounded uncertainty (JSON
+    has no infinity) that no lock threshold can pass."""
+    est, status = cal.fused, cal.status
+    if est is None or status == "searching":
+        return Fused(T_map_world=None, status="searching", frames=len(cal),
+                     inliers=0 if est is None else est.inliers,
+                     sigma_t_m=UNKNOWN_SIGMA_T_M if est is None else est.sigma_t_m,
+                     sigma_yaw_deg=UNKNOWN_SIGMA_YAW_DEG if est is None else est.sigma_yaw_deg)
+    return Fused(T_map_world=T_to_list(est.T_map_world), status=status, frames=est.frames,
+                 inliers=est.inliers, sigma_t_m=est.sigma_t_m, sigma_yaw_deg=est.sigma_yaw_deg)
+
+
 def frame_calibration(cloud: UprightCloud, found: Sequence[WorldDetection],
                       cal: SessionCalibration, min_score: float) -> Calibration | None:
     """This frame's calibration and the session's fused one; None without T_map_base.
@@ -81,19 +95,7 @@ def frame_calibration(cloud: UprightCloud, found: Sequence[WorldDetection],
         T_map_world = cal.add(cloud.T_map_base, best.T_world_base, best.sigma_pos_m,
                               best.sigma_yaw_rad)
         frame_cal = FrameCalibration(T_map_world=T_to_list(T_map_world))
-    est = cal.fused
-    status = cal.status
-    if est is None or status == "searching":
-        # Nothing fused yet: the uncertainty is unbounded, sent as finite sentinels (JSON has
-        # no infinity) that no lock threshold can pass.
-        fused = Fused(T_map_world=None, status="searching", frames=len(cal),
-                      inliers=0 if est is None else est.inliers,
-                      sigma_t_m=UNKNOWN_SIGMA_T_M if est is None else est.sigma_t_m,
-                      sigma_yaw_deg=UNKNOWN_SIGMA_YAW_DEG if est is None else est.sigma_yaw_deg)
-    else:
-        fused = Fused(T_map_world=T_to_list(est.T_map_world), status=status, frames=est.frames,
-                      inliers=est.inliers, sigma_t_m=est.sigma_t_m,
-                      sigma_yaw_deg=est.sigma_yaw_deg)
+    fused = fused_of(cal)
     return Calibration(frame=frame_cal, fused=fused)
 
 

@@ -16,28 +16,14 @@ from fastapi import APIRouter, Depends
 from fastapi.responses import Response
 from starlette.requests import Request
 
-from robocal.geometry.transforms import T_to_list
 from robocal.server.auth import require_token
 from robocal.server.http_io import respond
-from robocal.server.results import UNKNOWN_SIGMA_T_M, UNKNOWN_SIGMA_YAW_DEG
+from robocal.server.results import fused_of
 from robocal.server.runtime import Runtime, get_runtime
 from robocal.server.sessions import ENDED_KEPT
 from robocal.wire.protocol import ErrorCode, Fused, ProtocolError
 
 router = APIRouter()
-
-
-def session_fused(cal) -> Fused:  # noqa: ANN001 - server/calibration.py's SessionCalibration
-    """The session's fused calibration now, as its next result would carry it."""
-    est, status = cal.fused, cal.status
-    if est is not None and status != "searching":
-        return Fused(T_map_world=T_to_list(est.T_map_world), status=status, frames=est.frames,
-                     inliers=est.inliers, sigma_t_m=est.sigma_t_m,
-                     sigma_yaw_deg=est.sigma_yaw_deg)
-    sigmas = (UNKNOWN_SIGMA_T_M, UNKNOWN_SIGMA_YAW_DEG) if est is None else \
-        (est.sigma_t_m, est.sigma_yaw_deg)
-    return Fused(status="searching", frames=len(cal), inliers=0 if est is None else est.inliers,
-                 sigma_t_m=sigmas[0], sigma_yaw_deg=sigmas[1])
 
 
 @router.get("/v1/sessions/{session_id}/calibration", tags=["v1"], response_model=Fused,
@@ -51,4 +37,4 @@ async def session_calibration(session_id: str, request: Request,
     cal = runtime.sessions.calibration_of(session_id)
     if cal is None:
         raise ProtocolError(ErrorCode.not_found, f"no session {session_id!r}")
-    return respond(request, session_fused(cal).model_dump(mode="json", exclude_none=True))
+    return respond(request, fused_of(cal).model_dump(mode="json", exclude_none=True))
