@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -190,8 +191,28 @@ def compute_metrics(results: list[FrameResult], center_base: np.ndarray) -> Metr
     )
 
 
-def _scored_frames(det, ds: Dataset, min_points: int, limit: int | None, progress=None):
-    """Each usable frame's label, upright sample, detections and detector FrameResult."""
+DataRoots = str | Path | Sequence[str | Path]
+
+
+def _datasets(data: DataRoots) -> list[Dataset]:
+    """One dataset or several: several are pooled (one ranking for AP, one set of errors), so
+    a held-out set may span lenses and sensors, one dataset each."""
+    roots = [data] if isinstance(data, str | Path) else list(data)
+    if not roots:
+        raise ValueError("no dataset to evaluate")
+    return [Dataset(r) for r in roots]
+
+
+def _scored_frames(det, datasets: list[Dataset], min_points: int, limit: int | None,
+                   progress=None):
+    """Each usable frame's label, upright sample, detections and detector FrameResult.
+
+    limit: at most this many frames of each dataset."""
+    for ds in datasets:
+        yield from _scored_dataset(det, ds, min_points, limit, progress)
+
+
+def _scored_dataset(det, ds: Dataset, min_points: int, limit: int | None, progress=None):
     for fid in ds.ids[:limit] if limit else ds.ids:
         label = ds.label(fid)
         if label is None or not label.usable:
@@ -212,13 +233,13 @@ def _scored_frames(det, ds: Dataset, min_points: int, limit: int | None, progres
             progress(1)
 
 
-def evaluate(data: str | Path, checkpoint: str | Path | None = None, device: str = "auto",
+def evaluate(data: DataRoots, checkpoint: str | Path | None = None, device: str = "auto",
              min_points: int = 100, limit: int | None = None, progress=None) -> Metrics:
-    """Run the detector over every usable frame of a dataset and score it."""
+    """Run the detector over every usable frame of a dataset (or several, pooled); score it."""
     from robocal.model.detector import Detector
 
     det = Detector.load(checkpoint, device=device)
-    results = [r for *_, r in _scored_frames(det, Dataset(data), min_points, limit, progress)]
+    results = [r for *_, r in _scored_frames(det, _datasets(data), min_points, limit, progress)]
     return compute_metrics(results, det.profile.box_center_base)
 
 
@@ -290,7 +311,7 @@ class FitEvaluation:
         return head + "\n" + "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)
 
 
-def evaluate_fit(data: str | Path, checkpoint: str | Path | None = None, device: str = "auto",
+def evaluate_fit(data: DataRoots, checkpoint: str | Path | None = None, device: str = "auto",
                  min_points: int = 100, limit: int | None = None, progress=None,
                  joints: bool = False, top_k: int = 3) -> FitEvaluation:
     """Detector, then PoseFitter (model/refine.py) on its ``top_k`` detections of each frame.
@@ -308,7 +329,7 @@ def evaluate_fit(data: str | Path, checkpoint: str | Path | None = None, device:
     fitter = PoseFitter(load_robot_model(prof), box_min=prof.box_min, box_max=prof.box_max)
     raw, ver, fit_ms = [], [], []
     fp_verified = 0
-    for label, sample, dets, res in _scored_frames(det, Dataset(data), min_points, limit,
+    for label, sample, dets, res in _scored_frames(det, _datasets(data), min_points, limit,
                                                    progress):
         q = label.extra.get("joints") if joints else None
         t0 = time.perf_counter()

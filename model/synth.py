@@ -7,8 +7,12 @@ the map frame is the simulation frame (z up), the headset's world frame has its 
 
 Rendering goes through the sensor's LUT: a finer pinhole image covering the LUT's field of
 view is rendered, then sampled along each pixel's own ray, so a distorted lens is honoured.
-Time-of-flight artefacts follow: range noise growing with distance, flying pixels at depth
-edges, dropouts, 0 for no return, values beyond the range limits left in.
+Time-of-flight artefacts follow: flying pixels at depth edges, dropouts, 0 for no return,
+values beyond the range limits left in; with ``tof="full"`` (synth-3) a returned-power model
+(per-body albedo, incidence, distance) sets the range noise, drops weak and saturated returns,
+biases concave corners by multipath and fades the far range. Rooms hold people (standing or
+walking), shelves, carts and sometimes an occluder between the headset and the robot.
+docs/dataset.md lists every option.
 """
 
 from __future__ import annotations
@@ -26,14 +30,21 @@ from pathlib import Path
 import numpy as np
 
 from robocal.geometry.sensors import Sensor
-from robocal.geometry.transforms import inv_T, make_T, rot_z, rpy_to_R, yaw_of
+from robocal.geometry.transforms import inv_T, make_T, rot_x, rot_y, rot_z, rpy_to_R, yaw_of
 from robocal.geometry.upright import R_zup_from_yup
 from robocal.model.dataset import LABELLED, NO_ROBOT, Dataset, DepthFrame, Label, RobotLabel
 from robocal.model.profiles import RobotProfile, load_profile
 
 # synth-2: the headset world's origin lies in the room (synth-1: up to 28 m away); the
 # detector's view (points and boxes in the upright frame) is the same for both.
-GENERATOR_VERSION = "synth-2"
+# synth-3 (issue #12): a time-of-flight model driven by returned power (per-body albedo,
+# incidence, distance: noise, weak-return dropout, saturation, multipath near concave corners,
+# a per-sequence range fade; tof="full"), people standing and walking, occluders between the
+# headset and the robot, shelves and carts, distances 0.8-5 m. With tof="basic",
+# n_people=(0, 0), p_occluder=0, n_shelves=n_carts=(0, 0) and distance_m=(0.9, 4.0) the frames
+# and labels are synth-2's, byte for byte (every new draw comes from its own random stream),
+# but for the frame times, which synth-3 fixes: one start per sequence, then the sensor's rate.
+GENERATOR_VERSION = "synth-3"
 
 # Robots that are not the target, placed on the floor as distractors: (urdf, scale range).
 DISTRACTORS: list[tuple[str, tuple[float, float]]] = [
@@ -71,7 +82,9 @@ class SynthConfig:
     p_robot_absent: float = 0.12  # sequences without the robot
     p_look_away: float = 0.06  # frames aimed away from the robot
     p_partial: float = 0.15  # sequences aimed off the robot (partly out of view)
-    distance_m: tuple[float, float] = (0.9, 4.0)  # headset to robot box centre, horizontal
+    # Headset to robot box centre, horizontal: from arm's length to beyond the long-throw
+    # range (points past sensor.max_m are cut; a frame without robot points is no-robot).
+    distance_m: tuple[float, float] = (0.8, 5.0)
     head_height_m: tuple[float, float] = (1.45, 1.85)
     walk_speed_mps: tuple[float, float] = (0.1, 1.2)
     robot_speed_mps: tuple[float, float] = (0.0, 0.6)
@@ -100,6 +113,49 @@ class SynthConfig:
     edge_jump_m: float = 0.08
     p_dropout: float = 0.01  # random pixels with no return
     n_dark_patches: tuple[int, int] = (0, 4)  # low-reflectivity blobs with no return
+    # "full": the returned-power model below on top of the artefacts above (synth-3);
+    # "basic": the artefacts above only, noise sigma = s0 + s2 * D^2 (synth-2).
+    tof: str = "full"
+    # Infrared albedo per body, drawn once per sequence: scenery (furniture, boxes, shelves,
+    # carts, distractor robots), the floor and walls, people (legs, torso and arms, head each
+    # their own draw), and the robot's parts in the profile's order (husky_iiwa: the Husky's
+    # black plastic, the iiwa's light paint; further parts take ``albedo``).
+    albedo: tuple[float, float] = (0.08, 0.9)
+    albedo_room: tuple[float, float] = (0.25, 0.8)
+    albedo_people: tuple[float, float] = (0.05, 0.6)
+    albedo_robot_parts: tuple[tuple[float, float], ...] = ((0.06, 0.2), (0.45, 0.85))
+    # Returned power relative to an albedo-0.5 surface facing the sensor at 2 m:
+    # P = gain * (albedo / 0.5) * cos(incidence) * (2 m / D)^2, the gain drawn per sequence
+    # (exposure, ambient light, emitter differences between devices).
+    power_gain: tuple[float, float] = (0.6, 1.6)
+    noise_sigma_power_m: float = 0.004  # sigma = s0 + this / sqrt(P) (replaces the D^2 law)
+    min_power: float = 0.02  # below: no return; from 1x to 2x this, returns fade in
+    saturation_power: float = 25.0  # above: saturated, marked invalid (0) as HL2 does
+    # Multipath: up to this positive bias (reads too far) where the surfaces around a pixel
+    # bend towards the camera (a concave corner), over a window of this many pixels each side.
+    multipath_max_m: float = 0.03
+    multipath_window_px: int = 12
+    # Long-throw range fade: per sequence a cut at this fraction of sensor.max_return_m,
+    # returns beyond it dropping out linearly to none range_fade_m further on.
+    range_cut_frac: tuple[float, float] = (0.55, 1.0)
+    range_fade_m: float = 1.0
+    # People (synth-3): humans built from boxes, cylinders and a sphere, 1.5-1.95 m tall,
+    # standing (swaying, turning a little) or walking; about a third each placed anywhere in
+    # the room, near the robot, or ahead of the headset in its view.
+    n_people: tuple[int, int] = (0, 3)
+    person_height_m: tuple[float, float] = (1.5, 1.95)
+    p_walking: float = 0.6
+    person_speed_mps: tuple[float, float] = (0.3, 1.4)
+    # Sequences with something (a crate, a table, a person, a cart) between the headset and
+    # the robot, set beside the middle frame's line of sight so that it hides one side of the
+    # robot and never the whole of it.
+    p_occluder: float = 0.25
+    n_shelves: tuple[int, int] = (0, 3)  # tall shelving: side panels and 3-6 boards
+    n_carts: tuple[int, int] = (0, 2)  # a tray on four thin legs, a lower shelf, a handle
+
+    def __post_init__(self) -> None:
+        if self.tof not in ("full", "basic"):
+            raise ValueError(f"tof must be 'full' or 'basic', got {self.tof!r}")
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
@@ -148,6 +204,79 @@ class ArmJoint:
     default: float  # the profile's pose
 
 
+@dataclass(frozen=True)
+class PersonDims:
+    """A human's build in its own frame (x forward, y left, z up, origin on the floor between
+    the feet), from a height and a girth factor with adult proportions: hips at 0.5 of the
+    height, shoulders at 0.815, a head of 0.13 (as a sphere), arms of 0.42."""
+
+    height: float
+    girth: float = 1.0
+
+    @property
+    def s(self) -> float:  # lateral scale against a 1.75 m adult
+        return self.height / 1.75 * self.girth
+
+    @property
+    def hip(self) -> float:
+        return 0.5 * self.height
+
+    @property
+    def shoulder(self) -> float:
+        return 0.815 * self.height
+
+    @property
+    def head_r(self) -> float:
+        return 0.065 * self.height
+
+    @property
+    def arm_len(self) -> float:
+        return 0.42 * self.height
+
+    def shapes(self) -> dict[str, tuple[str, tuple[float, ...]]]:
+        """Part -> (primitive, box half extents | cylinder (radius, length) | (radius,))."""
+        s = self.s
+        neck = self.height - 2 * self.head_r - self.shoulder + 0.03
+        leg = ("box", (0.065 * s, 0.07 * s, self.hip / 2))
+        arm = ("cylinder", (0.04 * s, self.arm_len))
+        return {"leg_l": leg, "leg_r": leg,
+                "torso": ("box", (0.11 * s, 0.18 * s, (self.shoulder - self.hip) / 2 + 0.02)),
+                "arm_l": arm, "arm_r": arm, "neck": ("cylinder", (0.05 * s, neck)),
+                "head": ("sphere", (self.head_r,))}
+
+
+@dataclass
+class Person:
+    """A procedural human's bodies and its motion, per frame: position on the floor (map),
+    heading, and the gait's swing angle (legs opposite, arms against the legs)."""
+
+    bodies: dict[str, int]
+    dims: PersonDims
+    xy: np.ndarray  # (n, 2)
+    heading: np.ndarray  # (n,)
+    swing: np.ndarray  # (n,) rad
+
+    def part_poses(self, k: int) -> dict[str, np.ndarray]:
+        """T_map_part of each part's primitive (its centre, cylinders along their z) at k."""
+        d, s = self.dims, self.dims.s
+        T_person = make_T(rot_z(float(self.heading[k])), [*self.xy[k], 0.0])
+        out = {}
+        for side, sign in (("l", 1.0), ("r", -1.0)):
+            a = sign * float(self.swing[k])  # a leg swings about the hip's lateral axis
+            out[f"leg_{side}"] = (make_T(rot_y(a), [0.0, sign * 0.09 * s, d.hip])
+                                  @ make_T(np.eye(3), [0.0, 0.0, -d.hip / 2]))
+            # The arm on the same side swings against the leg, held a little off the body.
+            R_arm = rot_y(-0.7 * a) @ rot_x(-sign * 0.08)
+            out[f"arm_{side}"] = (make_T(R_arm, [0.0, sign * (0.18 + 0.045) * s,
+                                                 d.shoulder - 0.03])
+                                  @ make_T(np.eye(3), [0.0, 0.0, -d.arm_len / 2]))
+        out["torso"] = make_T(np.eye(3), [0.0, 0.0, (d.hip + d.shoulder) / 2])
+        neck = self.dims.shapes()["neck"][1][1]
+        out["neck"] = make_T(np.eye(3), [0.0, 0.0, d.shoulder - 0.015 + neck / 2])
+        out["head"] = make_T(np.eye(3), [0.01 * s, 0.0, d.height - d.head_r])
+        return {name: T_person @ T for name, T in out.items()}
+
+
 class Scene:
     """One pybullet world in DIRECT mode: a room, its objects, the robot, a camera."""
 
@@ -164,6 +293,11 @@ class Scene:
         # (body id, T_base_root, T_root_com) per part of the robot
         self.robot_parts: list[tuple[int, np.ndarray, np.ndarray]] = []
         self.robot_joints: list[ArmJoint] = []  # the robot's revolute/prismatic joints
+        # What each body is made of, for the time-of-flight model's albedo (ToFState.draw):
+        # body -> (kind, group); bodies of one group share a draw. Unlisted: "scenery", alone.
+        self.surface: dict[int, tuple[str, int]] = {}
+        self.people: list[Person] = []  # posed per frame by set_people
+        self.occluders: list[int] = []  # the bodies of add_occluder's occluder
         self._render_setup()
 
     # -- camera model -------------------------------------------------------------------------
@@ -200,7 +334,9 @@ class Scene:
     def reset(self) -> None:
         self.p.resetSimulation(physicsClientId=self.cid)
         self.bodies, self.robot_parts, self.robot_joints = [], [], []
+        self.surface, self.people, self.occluders = {}, [], []
         self.floor = self._load("plane.urdf")
+        self.surface[self.floor] = ("room", self.floor)
 
     def _load(self, urdf: str, scale: float = 1.0) -> int:
         p = self.p
@@ -247,7 +383,7 @@ class Scene:
         return body
 
     def add_box(self, half: np.ndarray, center: np.ndarray, yaw: float,
-                rgba: list[float] | None = None) -> int:
+                rgba: list[float] | None = None, kind: str = "scenery") -> int:
         p = self.p
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half.tolist(),
                                      physicsClientId=self.cid)
@@ -256,7 +392,71 @@ class Scene:
         body = p.createMultiBody(0, col, vis, center.tolist(), _quat(rot_z(yaw)),
                                  physicsClientId=self.cid)
         self.bodies.append(body)
+        self.surface[body] = (kind, body)
         return body
+
+    def add_compound(self, boxes: list[tuple[np.ndarray, np.ndarray]],
+                     cylinders: list[tuple[float, float, np.ndarray, np.ndarray]],
+                     xy: np.ndarray, yaw: float) -> int:
+        """One rendered body from boxes (half extents, centre) and cylinders (radius, length,
+        centre, axis-defining rotation) in its own frame, standing at ``xy``: a shelf or a cart
+        is one object to segmentation and costs one body. Visual only: nothing collides."""
+        p = self.p
+        types = [p.GEOM_BOX] * len(boxes) + [p.GEOM_CYLINDER] * len(cylinders)
+        halves = [h.tolist() for h, _ in boxes] + [[0.0, 0.0, 0.0]] * len(cylinders)
+        radii = [0.0] * len(boxes) + [r for r, _, _, _ in cylinders]
+        lengths = [0.0] * len(boxes) + [n for _, n, _, _ in cylinders]
+        pos = [c.tolist() for _, c in boxes] + [c.tolist() for _, _, c, _ in cylinders]
+        orn = [[0.0, 0.0, 0.0, 1.0]] * len(boxes) + [_quat(R) for _, _, _, R in cylinders]
+        vis = p.createVisualShapeArray(types, halfExtents=halves, radii=radii, lengths=lengths,
+                                       visualFramePositions=pos, visualFrameOrientations=orn,
+                                       physicsClientId=self.cid)
+        body = p.createMultiBody(0, -1, vis, [float(xy[0]), float(xy[1]), 0.0],
+                                 _quat(rot_z(yaw)), physicsClientId=self.cid)
+        self.bodies.append(body)
+        self.surface[body] = ("scenery", body)
+        return body
+
+    def add_person(self, dims: PersonDims, xy: np.ndarray, heading: np.ndarray,
+                   swing: np.ndarray) -> Person:
+        """A procedural human (see PersonDims) moving along ``xy`` (n, 2), posed at frame 0.
+        Visual-only primitives, one body per limb: trousers, shirt and head are separate
+        albedo groups (one draw each), as clothes and skin differ."""
+        p = self.p
+        bodies: dict[str, int] = {}
+        for name, (shape, size) in dims.shapes().items():
+            if shape == "box":
+                vis = p.createVisualShape(p.GEOM_BOX, halfExtents=list(size),
+                                          physicsClientId=self.cid)
+            elif shape == "cylinder":
+                vis = p.createVisualShape(p.GEOM_CYLINDER, radius=size[0], length=size[1],
+                                          physicsClientId=self.cid)
+            else:
+                vis = p.createVisualShape(p.GEOM_SPHERE, radius=size[0],
+                                          physicsClientId=self.cid)
+            bodies[name] = p.createMultiBody(0, -1, vis, [0.0, 0.0, -10.0],
+                                             physicsClientId=self.cid)
+            self.bodies.append(bodies[name])
+        group = {"leg": bodies["leg_l"], "torso": bodies["torso"], "arm": bodies["torso"],
+                 "neck": bodies["head"], "head": bodies["head"]}
+        for name, body in bodies.items():
+            self.surface[body] = ("person", group[name.split("_")[0]])
+        person = Person(bodies, dims, np.asarray(xy, dtype=np.float64),
+                        np.asarray(heading, dtype=np.float64), np.asarray(swing, dtype=np.float64))
+        self.people.append(person)
+        self.set_person(person, 0)
+        return person
+
+    def set_person(self, person: Person, k: int) -> None:
+        k = min(k, len(person.xy) - 1)
+        for name, T in person.part_poses(k).items():
+            self.p.resetBasePositionAndOrientation(person.bodies[name], T[:3, 3].tolist(),
+                                                   _quat(T[:3, :3]), physicsClientId=self.cid)
+
+    def set_people(self, k: int) -> None:
+        """Every person at frame k of its motion (the last pose held past its end)."""
+        for person in self.people:
+            self.set_person(person, k)
 
     def add_cylinder(self, radius: float, height: float, xy: np.ndarray) -> int:
         p = self.p
@@ -286,6 +486,7 @@ class Scene:
                 self.robot_joints.append(ArmJoint(body, j, info[1].decode(), float(info[8]),
                                                   float(info[9]), float(default)))
             T_base_root = make_T(rpy_to_R(*part.rpy), part.xyz)
+            self.surface[body] = (f"robot{len(self.robot_parts)}", body)
             self.robot_parts.append((body, T_base_root, self._com_offset(body)))
 
     def set_joints(self, joints: dict[str, float]) -> None:
@@ -335,11 +536,208 @@ class Scene:
         return dist, ids
 
 
+@dataclass
+class ToFState:
+    """A sequence's draws for the full time-of-flight model: every body's albedo, the power
+    gain, the range cut, and the random stream its per-pixel draws come from (its own, so that
+    tof="full" changes nothing but the depth images)."""
+
+    albedo: np.ndarray  # albedo by segmentation id + 1 (index 0: nothing hit)
+    gain: float = 1.0
+    range_cut_m: float = math.inf
+    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+
+    @classmethod
+    def uniform(cls, albedo: float = 0.5, n_ids: int = 1, **kw) -> ToFState:
+        """Every body of the same albedo: for a caller without a scene (tests, a stand-in)."""
+        return cls(np.full(n_ids + 1, albedo), **kw)
+
+    @classmethod
+    def draw(cls, scene: Scene, sensor: Sensor, cfg: SynthConfig,
+             rng: np.random.Generator) -> ToFState:
+        """The sequence's draws: gain and range cut first, then the albedos of the robot's
+        parts, of the people, of everything else, each in body-id order, so that one more
+        object in a room changes no robot's or person's albedo."""
+        p, cid = scene.p, scene.cid
+        gain = float(rng.uniform(*cfg.power_gain))
+        cut = float(rng.uniform(*cfg.range_cut_frac)) * sensor.max_return_m
+        ids = sorted(p.getBodyUniqueId(i, physicsClientId=cid)
+                     for i in range(p.getNumBodies(physicsClientId=cid)))
+        table = np.full(max(ids, default=0) + 2, 0.5)
+        surface = {b: scene.surface.get(b, ("scenery", b)) for b in ids}
+        order = {"robot": 0, "person": 1}
+        drawn: dict[int, float] = {}
+        for body in sorted(ids, key=lambda b: (order.get(surface[b][0].rstrip("0123456789"), 2),
+                                               b)):
+            kind, group = surface[body]
+            if group not in drawn:
+                if kind.startswith("robot"):
+                    k = int(kind[5:])
+                    parts = cfg.albedo_robot_parts
+                    lo, hi = parts[k] if k < len(parts) else cfg.albedo
+                else:
+                    lo, hi = {"room": cfg.albedo_room, "person": cfg.albedo_people}.get(
+                        kind, cfg.albedo)
+                drawn[group] = float(rng.uniform(lo, hi))
+            table[body + 1] = drawn[group]
+        return cls(table, gain=gain, range_cut_m=cut, rng=rng)
+
+    def albedo_of(self, ids: np.ndarray) -> np.ndarray:
+        idx = np.asarray(ids, dtype=np.int64) + 1
+        return self.albedo[np.clip(idx, 0, len(self.albedo) - 1)]
+
+
+# Per LUT (by identity): its unit rays (3, H, W) float32 and its central pixel pitch.
+_RAYS: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+
+
+def _unit_rays(sensor: Sensor) -> tuple[np.ndarray, float]:
+    """(3, H, W) unit ray directions of the sensor's pixels (camera frame, 0 without a ray;
+    components first, as sums over them are then plain array adds) and the LUT's pitch at its
+    centre (unit-plane units per pixel); cached, as every frame of a sensor shares them."""
+    lut = sensor.lut
+    hit = _RAYS.get(id(lut))
+    if hit is None or hit[0] is not lut:
+        table = np.nan_to_num(lut.astype(np.float64), nan=0.0)
+        rays = np.concatenate([table, np.ones(table.shape[:2] + (1,))], axis=-1)
+        rays = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+        h, w = lut.shape[:2]
+        pitch = abs(float(table[h // 2, min(w // 2 + 1, w - 1), 0] - table[h // 2, w // 2, 0]))
+        if len(_RAYS) > 8:
+            _RAYS.clear()
+        hit = _RAYS[id(lut)] = (lut, np.ascontiguousarray(rays.transpose(2, 0, 1),
+                                                          dtype=np.float32), pitch)
+    return hit[1], hit[2]
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per-pixel dot product of (3, H, W) vector images."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _tangent(P: np.ndarray, axis: int) -> np.ndarray:
+    """Per pixel, the shorter of the forward and backward differences of points ``P``
+    (3, H, W) along image axis ``axis`` (1: rows, 2: columns): across a depth edge one side
+    jumps, the other stays on the surface, so edges do not tilt the normal."""
+    D = np.diff(P, axis=axis)
+    q = _dot(D, D)[None]
+    n = D.shape[axis]
+
+    def sl(a: np.ndarray, lo: int | None, hi: int | None) -> np.ndarray:
+        idx = [slice(None)] * 3
+        idx[axis] = slice(lo, hi)
+        return a[tuple(idx)]
+
+    T = np.empty_like(P)
+    sl(T, 1, -1)[...] = np.where(sl(q, 0, n - 1) < sl(q, 1, None), sl(D, 0, n - 1),
+                                 sl(D, 1, None))
+    sl(T, 0, 1)[...] = sl(D, 0, 1)
+    sl(T, -1, None)[...] = sl(D, -1, None)
+    return T
+
+
+def _box_sum(a: np.ndarray, r: int) -> np.ndarray:
+    """Sum over the (2r+1)^2 window around each pixel (zeros beyond the border), (H, W, C),
+    from one padded integral image."""
+    h, w = a.shape[:2]
+    k = 2 * r + 1
+    c = np.zeros((h + k, w + k) + a.shape[2:])
+    c[r + 1:r + 1 + h, r + 1:r + 1 + w] = a
+    np.cumsum(c, axis=0, out=c)
+    np.cumsum(c, axis=1, out=c)
+    return c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]
+
+
+def tof_power_and_multipath(dist: np.ndarray, sensor: Sensor, cfg: SynthConfig,
+                            albedo: np.ndarray, gain: float = 1.0,
+                            edge: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Relative returned power and multipath bias (m) per pixel from clean radial distances.
+
+    Power: gain * (albedo / 0.5) * cos(incidence) * (2 m / D)^2, 1 for an albedo-0.5 surface
+    facing the sensor at 2 m; the incidence from local normals of the distance image (the
+    shorter of the two neighbour differences per axis, so depth edges do not tilt them).
+
+    Multipath, an image-space stand-in for light that reaches a surface via another one: the
+    mean of the points within ``multipath_window_px`` around a pixel, measured from the pixel
+    along the window's normal (towards the camera) and divided by the window's size, says how
+    much the surroundings bend towards the camera: 0 on a plane, > 0 in a concave corner (a
+    floor meeting a wall, an inside corner), < 0 on a convex one. The bias grows with it up to
+    ``multipath_max_m`` at a 90-degree corner, scaled by the surroundings' albedo (they are
+    the secondary source). The normal is the window's (from its summed tangents), so a plane
+    reads 0 however it is sampled. Pixels with a depth edge (``edge``) in the window get none:
+    there the window mixes unrelated surfaces. It is computed at half resolution (it varies
+    slowly) and repeated to full.
+    """
+    hit = np.isfinite(dist)
+    d = np.where(hit, dist, 0.0).astype(np.float32)
+    rays, pitch = _unit_rays(sensor)
+    P = rays * d
+    a, b = _tangent(P, 2), _tangent(P, 1)  # along x, along y
+    n = np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                  a[0] * b[1] - a[1] * b[0]])
+    n_len = np.sqrt(_dot(n, n))
+    ok = hit & (n_len > 1e-12)
+    n /= np.where(ok, n_len, 1.0)
+    facing = -_dot(n, rays)  # cos(incidence), signed by the normal's orientation
+    cos = np.where(ok, np.clip(np.abs(facing), 0.05, 1.0), 1.0)
+    power = np.where(hit, gain * (albedo / 0.5) * cos * (2.0 / np.maximum(d, 0.05)) ** 2, 0.0)
+
+    r = int(cfg.multipath_window_px) // 2  # at half resolution
+    if cfg.multipath_max_m <= 0 or r <= 0:
+        return power, np.zeros(d.shape)
+    h, w = d.shape
+    hit2 = hit[::2, ::2]
+    P2 = P[:, ::2, ::2]
+    # An edge anywhere in a 2x2 cell marks the half-resolution pixel (1-pixel edges are not
+    # lost to the striding).
+    e = np.zeros((h + h % 2, w + w % 2), dtype=bool)
+    if edge is not None:
+        e[:h, :w] = edge
+    e2 = e[0::2, 0::2] | e[1::2, 0::2] | e[0::2, 1::2] | e[1::2, 1::2]
+    # The window's plane: through its mean point, its normal from the window's summed
+    # tangents. Points of one plane give 0 exactly, however the pixels sample it; a pixel's
+    # own normal would not (the renderer's depth steps tilt it, and the window's mean lies
+    # centimetres off the pixel on a floor seen at a grazing angle).
+    stack = np.stack([*(P2 * hit2), albedo[::2, ::2] * hit2, hit2, e2,
+                      *(a[:, ::2, ::2] * hit2), *(b[:, ::2, ::2] * hit2)], axis=-1,
+                     dtype=np.float64)
+    sums = _box_sum(stack, r).transpose(2, 0, 1)
+    cnt = np.maximum(sums[4], 1.0)
+    mean_p = sums[:3] / cnt
+    sa, sb = sums[6:9], sums[9:12]
+    n2 = np.stack([sa[1] * sb[2] - sa[2] * sb[1], sa[2] * sb[0] - sa[0] * sb[2],
+                   sa[0] * sb[1] - sa[1] * sb[0]])
+    n2 /= np.maximum(np.sqrt(_dot(n2, n2)), 1e-12)
+    n2 *= np.where(_dot(n2, P2) > 0, -1.0, 1.0)  # towards the camera
+    half_m = np.maximum(2 * r * pitch * d[::2, ::2], 1e-3)  # the window's half size, metres
+    bend = _dot(mean_p - P2, n2) / half_m
+    # A 90-degree corner's bend is about 0.25 at the corner itself (half the window on each
+    # face): that is where the bias is full. Below 0.06 it is none: the renderer samples each
+    # ray's depth from the nearest render pixel, which terraces a plane by millimetres, and
+    # those terraces would otherwise read as faint corners all over a floor seen at a grazing
+    # angle.
+    bias2 = cfg.multipath_max_m * np.clip((bend - 0.06) / 0.19, 0.0, 1.0) \
+        * np.clip(sums[3] / cnt / 0.5, 0.0, 1.0) * (sums[5] == 0)
+    bias = np.repeat(np.repeat(bias2, 2, axis=0), 2, axis=1)[:h, :w]
+    return power, np.where(ok, bias, 0.0)
+
+
 def tof_artefacts(dist: np.ndarray, sensor: Sensor, cfg: SynthConfig,
-                  rng: np.random.Generator) -> np.ndarray:
-    """Clean radial distances (m, inf = no hit) -> what a ToF sensor reports, uint16 units."""
+                  rng: np.random.Generator, ids: np.ndarray | None = None,
+                  state: ToFState | None = None) -> np.ndarray:
+    """Clean radial distances (m, inf = no hit) -> what a ToF sensor reports, uint16 units.
+
+    ``cfg.tof == "full"`` with a ``state`` (the sequence's albedos, gain, range cut) and the
+    segmentation ``ids`` adds the returned-power model (tof_power_and_multipath): noise
+    s0 + s_p / sqrt(P) instead of s0 + s2 D^2, no return below ``min_power`` (fading in up to
+    twice that), saturation (0) above ``saturation_power``, the multipath bias, and the range
+    fade past ``state.range_cut_m``. Its per-pixel draws come from ``state.rng``: ``rng`` is
+    drawn from exactly as by the basic artefacts, so the rest of a sequence is unchanged.
+    Without a state (the live renderer, any caller that has no scene) it is the basic model.
+    """
     d = dist.astype(np.float64).copy()
     hit = np.isfinite(d)
+    full = cfg.artefacts and cfg.tof == "full" and state is not None
     if cfg.artefacts:
         # Flying pixels: a pixel on a depth edge integrates both surfaces and reads in between.
         pad = np.pad(np.where(hit, d, 50.0), 1, mode="edge")
@@ -357,8 +755,18 @@ def tof_artefacts(dist: np.ndarray, sensor: Sensor, cfg: SynthConfig,
         lam = rng.random(d.shape)
         mixed = np.where(other < 49.0, lam * d + (1 - lam) * other, d)
         d = np.where(fly, mixed, d)
-        # Range noise grows with distance (ToF phase noise falls with returned power).
-        sigma = cfg.noise_sigma0_m + cfg.noise_sigma_per_m2 * np.where(hit, d, 0.0) ** 2
+        if full:
+            assert state is not None
+            albedo = state.albedo_of(ids) if ids is not None else np.full(d.shape, 0.5)
+            power, bias = tof_power_and_multipath(dist, sensor, cfg, albedo, state.gain, edge)
+            d = d + bias
+            # Phase noise falls with returned power (shot noise): sigma ~ 1 / sqrt(P).
+            sigma = cfg.noise_sigma0_m + cfg.noise_sigma_power_m / np.sqrt(
+                np.maximum(power, 1e-6))
+            sigma = np.where(hit, np.minimum(sigma, 0.1), 0.0)
+        else:
+            # Range noise grows with distance (ToF phase noise falls with returned power).
+            sigma = cfg.noise_sigma0_m + cfg.noise_sigma_per_m2 * np.where(hit, d, 0.0) ** 2
         d = d + rng.standard_normal(d.shape) * sigma
         # Dropouts: random pixels, and dark patches that return nothing.
         drop = rng.random(d.shape) < cfg.p_dropout
@@ -367,6 +775,17 @@ def tof_artefacts(dist: np.ndarray, sensor: Sensor, cfg: SynthConfig,
             cy, cx = rng.uniform(0, h), rng.uniform(0, w)
             ry, rx = rng.uniform(3, h / 10), rng.uniform(3, w / 10)
             drop |= ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 < 1.0
+        if full:
+            assert state is not None
+            u = state.rng.random(d.shape)
+            # Too little light: no return, fading in between min_power and twice it.
+            p_return = np.clip(power / max(cfg.min_power, 1e-12) - 1.0, 0.0, 1.0)
+            drop |= hit & (u >= p_return)
+            # Too much light: the pixel saturates, and HL2 marks it invalid.
+            drop |= hit & (power > cfg.saturation_power)
+            # The long-throw range fades out past the sequence's cut.
+            fade = np.clip((dist - state.range_cut_m) / max(cfg.range_fade_m, 1e-6), 0.0, 1.0)
+            drop |= hit & (state.rng.random(d.shape) < fade)
         d[drop] = np.inf
     d[~(d <= sensor.max_return_m)] = np.inf  # beyond the return range, or no hit: 0
     units = np.round(d / sensor.depth_unit_m)
@@ -397,7 +816,11 @@ def plan_sequence(rng: np.random.Generator, cfg: SynthConfig, profile: RobotProf
     T_map_world = make_T(R_mw, t_mw)
 
     dt = 1.0 / rate_hz
-    times = [float(rng.uniform(100, 10000)) + k * dt for k in range(n_frames)]
+    # One start time per sequence, then the sensor's rate. (synth-2 drew a new start for
+    # every frame, so times jumped within a sequence; the draws stay, so that every later
+    # draw of the sequence, and so every image, is as before.)
+    starts = [float(rng.uniform(100, 10000)) for _ in range(n_frames)]
+    times = [starts[0] + k * dt for k in range(n_frames)]
     # The robot drives: constant speed and turn rate over the (short) sequence.
     xy0 = rng.uniform(-1.5, 1.5, size=2)
     yaw0 = rng.uniform(-np.pi, np.pi)
@@ -448,9 +871,27 @@ def _free(xy: np.ndarray, keep_out: list[tuple[np.ndarray, float]], radius: floa
     return all(np.linalg.norm(xy - c) > r + radius for c, r in keep_out)
 
 
+@dataclass
+class RoomStreams:
+    """The random streams of synth-3's additions to a room, one per feature and none of them
+    ``build_room``'s own: with every addition turned off the room is synth-2's. (What is
+    placed first takes space that later objects then avoid: the occluder, placed before the
+    furniture as it needs the room between the headset and the robot, moves the furniture.)"""
+
+    objects: np.random.Generator  # shelves and carts
+    people: np.random.Generator
+    occluder: np.random.Generator
+
+    @classmethod
+    def of(cls, seed: int, seq_index: int) -> RoomStreams:
+        return cls(*(np.random.default_rng([seed, seq_index, k]) for k in (2, 3, 4)))
+
+
 def build_room(scene: Scene, plan: SequencePlan, rng: np.random.Generator,
-               cfg: SynthConfig) -> dict:
-    """Walls, furniture, clutter and distractor robots, kept off the robot's and camera's paths."""
+               cfg: SynthConfig, extras: RoomStreams | None = None) -> dict:
+    """Walls, furniture, clutter and distractor robots, kept off the robot's and camera's paths;
+    with ``extras`` also synth-3's shelves, carts, people and occluder (render_sequence passes
+    them; a caller without them, such as the live renderer, gets the synth-2 room)."""
     scene.reset()
     size = rng.uniform(*cfg.room_size_m, size=2)
     room_yaw = rng.uniform(-np.pi, np.pi)
@@ -467,13 +908,16 @@ def build_room(scene: Scene, plan: SequencePlan, rng: np.random.Generator,
             c = R_room @ c
             c[2] = height / 2
             grey = float(rng.uniform(0.5, 0.9))
-            scene.add_box(half, c, room_yaw, [grey, grey, grey, 1])
+            scene.add_box(half, c, room_yaw, [grey, grey, grey, 1], kind="room")
 
     keep_out: list[tuple[np.ndarray, float]] = []
     for T in plan.robot_poses[:: max(1, len(plan.robot_poses) // 4)] + plan.robot_poses[-1:]:
         keep_out.append((T[:2, 3] + T[:2, :2] @ np.array([0.15, 0.0]), 0.85))
     for T in plan.camera_poses:
         keep_out.append((T[:2, 3], 0.45))
+    n_reserved = len(keep_out)  # the robot's and the camera's paths; objects follow
+    occluder = add_occluder(scene, plan, extras.occluder, cfg, keep_out, n_reserved) \
+        if extras is not None else {}
 
     def spot(radius: float, near_robot: bool = False) -> np.ndarray | None:
         for _ in range(30):
@@ -515,12 +959,259 @@ def build_room(scene: Scene, plan: SequencePlan, rng: np.random.Generator,
                 scene.add_box(half, np.array([xy[0], xy[1], half[2]]),
                               rng.uniform(-np.pi, np.pi), col)
         counts["boxes"] += xy is not None
+    if extras is not None:
+        def room_xy(g: np.random.Generator, radius: float) -> np.ndarray:
+            return R_room[:2, :2] @ (g.uniform(-0.5, 0.5, size=2) * (size - 2 * radius))
+
+        counts.update(add_hall_objects(scene, extras.objects, cfg, keep_out, room_xy))
+        counts.update(add_people(scene, plan, extras.people, cfg, keep_out, room_xy))
+        counts.update(occluder)
     if not plan.robot_present and cfg.p_decoy > 0 and rng.random() < cfg.p_decoy:
         add_decoy(scene, plan.robot_poses[0], rng)
         counts["decoys"] = 1
     if plan.robot_present:
         scene.add_robot()
     return counts
+
+
+Boxes = list[tuple[np.ndarray, np.ndarray]]  # (half extents, centre) per box
+Cylinders = list[tuple[float, float, np.ndarray, np.ndarray]]  # (radius, length, centre, R)
+_ALONG_Y = rot_x(np.pi / 2)  # a cylinder (along z) turned to lie along y
+
+
+def shelf_parts(g: np.random.Generator) -> tuple[Boxes, Cylinders, np.ndarray]:
+    """Warehouse shelving in its own frame (x: depth, y: width, z up): side panels, maybe a
+    back, 3-6 boards, some boxes stored on them. Returns the parts and (half depth, half
+    width, height)."""
+    w, dep, h, t = g.uniform(0.8, 2.0), g.uniform(0.35, 0.6), g.uniform(1.6, 2.4), \
+        g.uniform(0.02, 0.04)
+    boxes: Boxes = [(np.array([dep / 2, t / 2, h / 2]), np.array([0.0, y, h / 2]))
+                    for y in (w / 2 - t / 2, -w / 2 + t / 2)]
+    if g.random() < 0.5:
+        boxes.append((np.array([t / 2, w / 2, h / 2]), np.array([-dep / 2 + t / 2, 0.0, h / 2])))
+    levels = np.linspace(0.08, h - t / 2, int(g.integers(3, 7)))
+    for z in levels:
+        boxes.append((np.array([dep / 2, w / 2 - t, t / 2]), np.array([0.0, 0.0, z])))
+    for z in levels[:-1]:  # stored goods, on some boards
+        if g.random() < 0.5:
+            half = np.array([g.uniform(0.08, dep / 2 - 0.01), g.uniform(0.08, w / 4),
+                             g.uniform(0.05, 0.2)])
+            y = g.uniform(-1, 1) * (w / 2 - t - half[1])
+            boxes.append((half, np.array([dep / 2 - half[0], y, z + t / 2 + half[2]])))
+    return boxes, [], np.array([dep / 2, w / 2, h])
+
+
+def cart_parts(g: np.random.Generator) -> tuple[Boxes, Cylinders, np.ndarray]:
+    """A trolley in its own frame: a tray on four thin legs with castors, maybe a lower shelf
+    and a load, a push handle at the back (-x). Returns the parts and (half length, half
+    width, height with the handle)."""
+    ln, w, h = g.uniform(0.6, 1.1), g.uniform(0.4, 0.7), g.uniform(0.7, 1.0)
+    boxes: Boxes = [(np.array([ln / 2, w / 2, 0.02]), np.array([0.0, 0.0, h - 0.02]))]
+    if g.random() < 0.7:
+        boxes.append((np.array([ln / 2, w / 2, 0.015]), np.array([0.0, 0.0, g.uniform(0.15, 0.3)])))
+    if g.random() < 0.5:
+        half = np.array([g.uniform(0.1, ln / 2), g.uniform(0.1, w / 2), g.uniform(0.05, 0.3)])
+        boxes.append((half, np.array([0.0, 0.0, h + half[2]])))
+    cyl: Cylinders = []
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            x, y = sx * (ln / 2 - 0.03), sy * (w / 2 - 0.03)
+            cyl.append((0.015, h - 0.08, np.array([x, y, 0.08 + (h - 0.08) / 2]), np.eye(3)))
+            cyl.append((0.04, 0.03, np.array([x, y, 0.04]), _ALONG_Y))  # a castor
+    hh = g.uniform(0.2, 0.35)
+    for sy in (-1, 1):
+        cyl.append((0.012, hh, np.array([-ln / 2 + 0.015, sy * (w / 2 - 0.04), h + hh / 2]),
+                    np.eye(3)))
+    cyl.append((0.015, w - 0.06, np.array([-ln / 2 + 0.015, 0.0, h + hh]), _ALONG_Y))
+    return boxes, cyl, np.array([ln / 2, w / 2, h + hh])
+
+
+def table_parts(g: np.random.Generator) -> tuple[Boxes, Cylinders, np.ndarray]:
+    """A work table: a top on four square legs. Returns the parts and (half length, half
+    width, height)."""
+    ln, w, h = g.uniform(1.0, 1.8), g.uniform(0.6, 0.9), g.uniform(0.7, 0.95)
+    boxes: Boxes = [(np.array([ln / 2, w / 2, 0.02]), np.array([0.0, 0.0, h - 0.02]))]
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            boxes.append((np.array([0.025, 0.025, (h - 0.04) / 2]),
+                          np.array([sx * (ln / 2 - 0.05), sy * (w / 2 - 0.05), (h - 0.04) / 2])))
+    return boxes, [], np.array([ln / 2, w / 2, h])
+
+
+def add_hall_objects(scene: Scene, g: np.random.Generator, cfg: SynthConfig,
+                     keep_out: list[tuple[np.ndarray, float]],
+                     room_xy: Callable[[np.random.Generator, float], np.ndarray]) -> dict:
+    """Shelves (anywhere in the hall) and carts (half of them near the robot's path)."""
+    counts: dict[str, int] = {}
+    for name, (lo, hi), parts in (("shelves", cfg.n_shelves, shelf_parts),
+                                  ("carts", cfg.n_carts, cart_parts)):
+        if hi <= 0:
+            continue
+        counts[name] = 0
+        for _ in range(int(g.integers(lo, hi + 1))):
+            boxes, cyl, ext = parts(g)
+            radius = float(np.hypot(ext[0], ext[1]))
+            for _try in range(30):
+                xy = room_xy(g, radius)
+                if _free(xy, keep_out, radius):
+                    keep_out.append((xy, radius))
+                    scene.add_compound(boxes, cyl, xy, g.uniform(-np.pi, np.pi))
+                    counts[name] += 1
+                    break
+    return counts
+
+
+def _frame_times(scene: Scene, plan: SequencePlan) -> np.ndarray:
+    """Seconds from a sequence's first frame to each of its frames."""
+    return np.arange(len(plan.camera_poses), dtype=np.float64) / scene.sensor.rate_hz
+
+
+def person_motion(g: np.random.Generator, start: np.ndarray, t: np.ndarray, walking: bool,
+                  cfg: SynthConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xy (n, 2), heading (n,), gait swing (n,)) at times ``t`` (s from the first frame).
+    Walking: an arc at constant speed and turn rate, legs swinging at a speed-dependent
+    cadence. Standing: swaying a centimetre or two, looking around, shifting the arms."""
+    h0 = g.uniform(-np.pi, np.pi)
+    ph = g.uniform(0, 2 * np.pi, size=4)
+    if walking:
+        v, w = g.uniform(*cfg.person_speed_mps), g.normal(0, 0.2)
+        heading = h0 + w * t
+        if abs(w) > 1e-6:
+            dx, dy = v / w * (np.sin(heading) - np.sin(h0)), -v / w * (np.cos(heading) - np.cos(h0))
+        else:
+            dx, dy = v * t * np.cos(h0), v * t * np.sin(h0)
+        xy = start + np.stack([dx, dy], axis=1)
+        swing = min(0.5, 0.2 + 0.2 * v) * np.sin(ph[0] + 2 * np.pi * (0.75 + 0.15 * v) * t)
+    else:
+        heading = h0 + 0.3 * np.sin(ph[0] + 2 * np.pi * 0.1 * t)
+        sway = 0.02 * np.stack([np.sin(ph[1] + 2 * np.pi * 0.25 * t),
+                                np.sin(ph[2] + 2 * np.pi * 0.2 * t)], axis=1)
+        xy = start + sway
+        swing = 0.08 * np.sin(ph[3] + 2 * np.pi * 0.3 * t)
+    return xy, heading, swing
+
+
+def add_people(scene: Scene, plan: SequencePlan, g: np.random.Generator, cfg: SynthConfig,
+               keep_out: list[tuple[np.ndarray, float]],
+               room_xy: Callable[[np.random.Generator, float], np.ndarray]) -> dict:
+    """People on paths clear of the robot's, the headset's and every object's place: a third
+    anywhere in the room, a third 1.1-3.5 m from the robot, a third ahead of the headset."""
+    if cfg.n_people[1] <= 0:
+        return {}
+    # Seconds from the first frame at the sensor's rate (not plan.times: those are drawn
+    # anew for every frame, so they do not step by the frame interval).
+    t = _frame_times(scene, plan)
+    mid = plan.camera_poses[len(plan.camera_poses) // 2]
+    fwd = mid[:2, 2] / max(float(np.linalg.norm(mid[:2, 2])), 1e-9)
+    placed = 0
+    for _ in range(int(g.integers(cfg.n_people[0], cfg.n_people[1] + 1))):
+        dims = PersonDims(float(g.uniform(*cfg.person_height_m)), float(g.uniform(0.85, 1.25)))
+        walking = bool(g.random() < cfg.p_walking)
+        mode = int(g.integers(3))
+        for _try in range(30):
+            if mode == 0:
+                start = room_xy(g, 0.3)
+            elif mode == 1:
+                a, r = g.uniform(-np.pi, np.pi), g.uniform(1.1, 3.5)
+                start = plan.robot_poses[0][:2, 3] + r * np.array([np.cos(a), np.sin(a)])
+            else:
+                start = mid[:2, 3] + fwd * g.uniform(1.0, 5.0) \
+                    + np.array([-fwd[1], fwd[0]]) * g.uniform(-1.5, 1.5)
+            xy, heading, swing = person_motion(g, start, t, walking, cfg)
+            if all(_free(q, keep_out, 0.3) for q in xy):
+                break
+        else:
+            continue
+        scene.add_person(dims, xy, heading, swing)
+        keep_out.extend((q, 0.3) for q in (xy[0], xy[len(xy) // 2], xy[-1]))
+        placed += 1
+    return {"people": placed}
+
+
+OCCLUDERS = ("crate", "table", "person", "cart")
+
+
+def add_occluder(scene: Scene, plan: SequencePlan, g: np.random.Generator, cfg: SynthConfig,
+                 keep_out: list[tuple[np.ndarray, float]], n_reserved: int) -> dict:
+    """With probability ``p_occluder``, something between the headset and the robot.
+
+    Set on the middle frame's line of sight from the head to the robot's box centre, a
+    fraction t of the way (0.2-0.85), turned broadside to it and moved sideways until its
+    inner edge's shadow falls 5-35 cm beside the robot's centre: it hides one side of the
+    robot but never the robot's centre in that frame, so the robot is never wholly hidden for
+    the whole sequence. It is
+    tall enough to reach into the sight lines to the robot's foot at that distance (else it
+    would hide nothing), keeps 0.7 m plus its size off the robot's path (the robot's box
+    reaches 0.74 m from its centre only at its corners) and 0.4 m plus its size off the
+    headset's: closer than build_room's keep-out, and placed before any furniture, so that
+    the space is there. ``scene.occluders`` lists its bodies.
+    """
+    if cfg.p_occluder <= 0:
+        return {}
+    if g.random() >= cfg.p_occluder:
+        return {"occluder": "none"}
+    k = len(plan.camera_poses) // 2
+    eye = plan.camera_poses[k][:3, 3]
+    centre_base = scene.profile.box_center_base
+    centres = [T[:2, :2] @ centre_base[:2] + T[:2, 3] for T in plan.robot_poses]
+    line = centres[min(k, len(centres) - 1)] - eye[:2]
+    r = float(np.linalg.norm(line))
+    u = line / max(r, 1e-9)
+    lat = np.array([-u[1], u[0]])
+    kind = OCCLUDERS[int(g.integers(len(OCCLUDERS)))]
+    if kind == "person":
+        dims = PersonDims(float(g.uniform(*cfg.person_height_m)), float(g.uniform(0.85, 1.25)))
+        ext = np.array([0.15 * dims.s, 0.27 * dims.s, dims.height])
+        boxes: Boxes = []
+        cyl: Cylinders = []
+    elif kind == "crate":
+        half = np.array([g.uniform(0.2, 0.4), g.uniform(0.25, 0.6), g.uniform(0.3, 0.75)])
+        boxes, cyl, ext = [(half, np.array([0.0, 0.0, half[2]]))], [], half * [1, 1, 2]
+    else:
+        boxes, cyl, ext = (table_parts if kind == "table" else cart_parts)(g)
+        if kind == "cart":  # its parts' x runs along the cart: turn it broadside
+            boxes = [(h[[1, 0, 2]], c[[1, 0, 2]]) for h, c in boxes]
+            cyl = [(ra, ln, c[[1, 0, 2]], _swap_xy(R)) for ra, ln, c, R in cyl]
+            ext = ext[[1, 0, 2]]
+        elif ext[0] > ext[1]:
+            boxes = [(h[[1, 0, 2]], c[[1, 0, 2]]) for h, c in boxes]
+            ext = ext[[1, 0, 2]]
+    radius = float(np.hypot(ext[0], ext[1]))
+    t_min = max(0.2, 1.0 - (ext[2] - 0.15) / max(float(eye[2]), 1.0))
+    if t_min >= 0.85:
+        return {"occluder": "none"}
+    for _try in range(25):
+        t = g.uniform(t_min, 0.85)
+        turn = g.normal(0, 0.15)  # broadside: its y (width) across the line, give or take
+        half_across = ext[1] * abs(np.cos(turn)) + ext[0] * abs(np.sin(turn))
+        # Its inner edge's shadow falls 5-35 cm beside the robot's centre (at the robot's
+        # distance): most of one side hidden, the centre seen.
+        off = g.choice([-1.0, 1.0]) * (half_across + t * g.uniform(0.05, 0.35))
+        xy = eye[:2] + u * t * r + lat * off
+        if (all(np.linalg.norm(xy - c) > 0.7 + radius for c in centres)
+                and all(np.linalg.norm(xy - T[:2, 3]) > 0.4 + radius for T in plan.camera_poses)
+                and _free(xy, keep_out[n_reserved:], radius)):
+            break
+    else:
+        return {"occluder": "none"}
+    yaw = float(np.arctan2(u[1], u[0]) + turn)  # its x along the line of sight
+    keep_out.append((xy, radius))
+    if kind == "person":
+        times = _frame_times(scene, plan)
+        xy_k, _, swing = person_motion(g, xy, times, False, cfg)
+        # Facing the headset or away from it, as people stand near a working robot.
+        heading = np.full(len(times), yaw + (np.pi if g.random() < 0.5 else 0.0))
+        person = scene.add_person(dims, xy_k, heading + g.normal(0, 0.3), swing)
+        scene.occluders.extend(person.bodies.values())
+    else:
+        scene.occluders.append(scene.add_compound(boxes, cyl, xy, yaw))
+    return {"occluder": kind}
+
+
+def _swap_xy(R: np.ndarray) -> np.ndarray:
+    """A part's rotation after its frame's x and y axes are swapped (a mirror both sides)."""
+    S = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    return S @ R @ S
 
 
 def add_decoy(scene: Scene, T_map_base: np.ndarray, rng: np.random.Generator) -> None:
@@ -554,9 +1245,11 @@ def render_sequence(
     cfg, sensor, profile = scene.cfg, scene.sensor, scene.profile
     rng = np.random.default_rng([seed, seq_index])
     plan = plan_sequence(rng, cfg, profile, sensor.rate_hz, n_frames)
-    counts = build_room(scene, plan, rng, cfg)
+    counts = build_room(scene, plan, rng, cfg, RoomStreams.of(seed, seq_index))
     # Its own stream, so that sets rendered with the arm held are unchanged by this option.
     arm = scene.arm_path(np.random.default_rng([seed, seq_index, 1]), n_frames)
+    tof = ToFState.draw(scene, sensor, cfg, np.random.default_rng([seed, seq_index, 5])) \
+        if cfg.artefacts and cfg.tof == "full" else None
     T_world_map = inv_T(plan.T_map_world)
     sequence = f"s{seed}-{seq_index:05d}"
     for k in range(n_frames):
@@ -564,8 +1257,9 @@ def render_sequence(
         if plan.robot_present:
             scene.set_robot_pose(T_map_base)
             scene.set_joints(arm[k])
+        scene.set_people(k)
         dist, ids = scene.render(plan.camera_poses[k])
-        depth = tof_artefacts(dist, sensor, cfg, rng)
+        depth = tof_artefacts(dist, sensor, cfg, rng, ids=ids, state=tof)
         robot_mask = np.isin(ids, list(scene.robot_ids)) if plan.robot_present else \
             np.zeros(ids.shape, dtype=bool)
         measured = depth.astype(np.float64) * sensor.depth_unit_m
@@ -584,6 +1278,11 @@ def render_sequence(
         extra = {"visible_points": visible, "truth": truth, "scene": counts, **plan.extra}
         if plan.robot_present:
             extra["joints"] = arm[k]
+        if scene.people:  # where each person stands (map x, y) and faces, this frame
+            extra["people"] = [[float(q.xy[min(k, len(q.xy) - 1), 0]),
+                                float(q.xy[min(k, len(q.xy) - 1), 1]),
+                                float(q.heading[min(k, len(q.heading) - 1)])]
+                               for q in scene.people]
         if plan.robot_present and visible > 0:
             label = Label(LABELLED, [RobotLabel.from_pose(T_world_map @ T_map_base, profile)],
                           source="synthetic", extra=extra)

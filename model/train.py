@@ -22,6 +22,7 @@ import os
 import signal
 import time
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -121,6 +122,18 @@ TRAIN_CONFIGS: dict[str, TrainConfig] = {"paper": TRAIN_PAPER, "cpu": TRAIN_CPU}
 # Data
 
 
+def _roots(d: str | Path | Sequence[str | Path]) -> list[Path]:
+    """One dataset root or several, as a list."""
+    return [Path(d)] if isinstance(d, str | Path) else [Path(x) for x in d]
+
+
+def _meta_roots(roots: list[Path]) -> str | list[str] | None:
+    """How a checkpoint's meta names its datasets: one path as before, several as a list."""
+    if not roots:
+        return None
+    return str(roots[0]) if len(roots) == 1 else [str(r) for r in roots]
+
+
 def usable_indices(ds: Dataset) -> list[int]:
     """Frames whose label is usable ("labelled" or "no_robot"); unlabelled ones are skipped."""
     out = []
@@ -134,22 +147,26 @@ def usable_indices(ds: Dataset) -> list[int]:
 class TrainingSamples(torch.utils.data.Dataset):
     """Upright clouds subsampled to a fixed count, augmented, with their boxes.
 
+    ``sources``: (dataset root, frame indices) pairs, concatenated in order: datasets of
+    different sensors (lenses, real recordings) train together, each read with its own LUT.
     Indexed by (position, epoch): the pair seeds the sample's own RNG, so the draw does not
     depend on which worker loads it, or on whether the run was resumed.
     """
 
-    def __init__(self, root: str | Path, indices: list[int], num_points: int,
+    def __init__(self, sources: Sequence[tuple[str | Path, list[int]]], num_points: int,
                  aug: AugmentConfig | None, seed: int) -> None:
-        self.ds = Dataset(root)
-        self.indices, self.num_points, self.aug, self.seed = indices, num_points, aug, seed
+        self.datasets = [Dataset(root) for root, _ in sources]
+        self.items = [(k, i) for k, (_, idx) in enumerate(sources) for i in idx]
+        self.num_points, self.aug, self.seed = num_points, aug, seed
 
     def __len__(self) -> int:
-        return len(self.indices)
+        return len(self.items)
 
     def __getitem__(self, key: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         pos, epoch = key
         rng = np.random.default_rng([self.seed, epoch, pos])
-        s = self.ds.sample(self.indices[pos])
+        k, i = self.items[pos]
+        s = self.datasets[k].sample(i)
         pts = s.points[np.isfinite(s.points).all(axis=1)]
         if len(pts) == 0:  # a frame with no valid depth: one point at the origin, no robot
             pts = np.zeros((1, 3), np.float32)
@@ -297,12 +314,12 @@ class TrainResult:
 
 
 def train(
-    data_dir: str | Path,
+    data_dir: str | Path | Sequence[str | Path],
     config_name: str = "cpu",
     out_dir: str | Path = "runs/votenet",
     resume: bool = False,
     device: str = "auto",
-    val_dir: str | Path | None = None,
+    val_dir: str | Path | Sequence[str | Path] | None = None,
     max_minutes: float | None = None,
     num_workers: int | None = None,
     model_overrides: dict[str, Any] | None = None,
@@ -311,6 +328,9 @@ def train(
     init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train config ``config_name`` ("paper" | "cpu") on data_dir; see the module docstring.
+
+    data_dir, val_dir: one dataset or several (their sensors may differ: different lenses,
+    real recordings; the robot profile must be the same), used together.
 
     resume: go on from out_dir/last.pt (its configs win over the arguments, but for the speed
     settings num_workers and train_overrides["threads"]). Without resume,
@@ -323,9 +343,17 @@ def train(
     t_start = time.monotonic()
     # The inputs first: a bad device or a missing dataset must not leave an empty out_dir.
     dev = pick_device(device)
-    ds = Dataset(data_dir)
-    vds = Dataset(val_dir) if val_dir is not None else None
-    profile = ds.profile
+    data_dirs = _roots(data_dir)
+    val_dirs = _roots(val_dir) if val_dir is not None else []
+    if not data_dirs:
+        raise ValueError("no training dataset given")
+    datasets = [Dataset(d) for d in data_dirs]
+    val_datasets = [Dataset(d) for d in val_dirs]
+    profile = datasets[0].profile
+    for d, other in zip(data_dirs + val_dirs, datasets + val_datasets, strict=True):
+        if other.profile.to_dict() != profile.to_dict():
+            raise ValueError(f"{d}: robot profile {other.profile.name!r} differs from "
+                             f"{data_dirs[0]}'s {profile.name!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     last_path, best_path, metrics_path = out / "last.pt", out / "best.pt", out / "metrics.jsonl"
@@ -363,20 +391,25 @@ def train(
     torch.set_num_threads(tcfg.threads or os.cpu_count() or 1)
     torch.manual_seed(tcfg.seed)
 
-    train_idx = usable_indices(ds)
-    if not train_idx:
-        raise ValueError(f"{data_dir}: no frames with a usable label (labelled / no_robot)")
-    train_set = TrainingSamples(data_dir, train_idx, cfg.num_points, tcfg.augment, tcfg.seed)
+    train_sources = [(d, usable_indices(x)) for d, x in zip(data_dirs, datasets, strict=True)]
+    train_set = TrainingSamples(train_sources, cfg.num_points, tcfg.augment, tcfg.seed)
+    if not len(train_set):
+        raise ValueError(f"{', '.join(map(str, data_dirs))}: no frames with a usable label "
+                         "(labelled / no_robot)")
+    train_idx = train_set.items
     val_loader = None
-    if vds is not None:
-        val_idx = usable_indices(vds)
-        if len(val_idx) > tcfg.val_max_frames:  # evenly spread, so every sequence shows up
-            val_idx = [val_idx[int(j)] for j in
-                       np.linspace(0, len(val_idx) - 1, tcfg.val_max_frames).round()]
-        if val_idx:
+    if val_datasets:
+        val_sources = [(d, usable_indices(x)) for d, x in zip(val_dirs, val_datasets, strict=True)]
+        n_val = sum(len(idx) for _, idx in val_sources)
+        if n_val > tcfg.val_max_frames:  # evenly spread, so every sequence shows up
+            keep = tcfg.val_max_frames / n_val
+            val_sources = [(d, [idx[int(j)] for j in np.unique(
+                np.linspace(0, len(idx) - 1, max(1, round(keep * len(idx)))).round())])
+                for d, idx in val_sources if idx]
+        if any(idx for _, idx in val_sources):
             # No augmentation; seeded subsampling (a fixed epoch key): the same set every time.
-            val_set = TrainingSamples(val_dir, val_idx, cfg.num_points, None, tcfg.seed)
-            keys = [(i, VAL_EPOCH) for i in range(len(val_idx))]
+            val_set = TrainingSamples(val_sources, cfg.num_points, None, tcfg.seed)
+            keys = [(i, VAL_EPOCH) for i in range(len(val_set))]
             val_loader = DataLoader(
                 val_set, batch_sampler=[keys[j:j + tcfg.batch_size]
                                         for j in range(0, len(keys), tcfg.batch_size)],
@@ -411,7 +444,7 @@ def train(
                 "progress": sched.progress(), "train_minutes": sched.seconds / 60,
                 "total_iterations": total, "iters_per_epoch": iters_per_epoch,
                 "best_val": best_val if best_val < math.inf else None,
-                "data_dir": str(data_dir), "val_dir": str(val_dir) if val_dir else None,
+                "data_dir": _meta_roots(data_dirs), "val_dir": _meta_roots(val_dirs),
                 "train_frames": len(train_idx), "device": str(dev), "params": n_params,
                 "init_from": str(init_from) if init_from is not None else None}
 

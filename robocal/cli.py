@@ -240,18 +240,43 @@ def synth(
     lens_jitter_deg: Annotated[float, typer.Option(
         min=0.0, help="Move the lens's focal scale and centre by about this many degrees, as "
                       "one device differs from another (HL2: about 1).")] = 0.0,
+    tof: Annotated[str, typer.Option(
+        help="full: time-of-flight artefacts driven by returned power (albedo, incidence, "
+             "distance: noise, dark/far dropout, saturation, multipath, range fade); basic: "
+             "synth-2's artefacts only.")] = "full",
+    people: Annotated[tuple[int, int] | None, typer.Option(
+        help="People standing or walking per room, min max (default 0 3).")] = None,
+    occluders: Annotated[float | None, typer.Option(
+        min=0.0, max=1.0, help="Share of sequences with a crate, table, person or cart between "
+                               "the headset and the robot, hiding part of it (default 0.25).")]
+    = None,
+    shelves: Annotated[tuple[int, int] | None, typer.Option(
+        help="Tall shelves per room, min max (default 0 3).")] = None,
+    carts: Annotated[tuple[int, int] | None, typer.Option(
+        help="Carts per room, min max (default 0 2).")] = None,
+    distance: Annotated[tuple[float, float] | None, typer.Option(
+        help="Headset to robot, horizontal metres, min max (default 0.8 5.0).")] = None,
 ) -> None:
     """Render synthetic headset depth frames of the robot in randomised rooms."""
     if lut is not None and not lut.is_file():
         raise UsageError(f"--lut {lut}: no such file")
+    if tof not in ("full", "basic"):
+        raise UsageError(f"--tof must be full or basic, got {tof!r}")
     over: dict = {"frames_per_sequence": frames_per_sequence, "p_decoy": decoys,
-                  "arm": arm.value}
+                  "arm": arm.value, "tof": tof}
     if robot_absent is not None:
         over["p_robot_absent"] = robot_absent
     if look_away is not None:
         over["p_look_away"] = look_away
+    if occluders is not None:
+        over["p_occluder"] = occluders
+    if distance is not None:
+        if not 0 < distance[0] <= distance[1]:
+            raise UsageError(f"--distance needs 0 < min <= max, got {distance}")
+        over["distance_m"] = tuple(distance)
     for name, key, value in (("--distractors", "n_distractors", distractors),
-                             ("--boxes", "n_boxes", boxes)):
+                             ("--boxes", "n_boxes", boxes), ("--people", "n_people", people),
+                             ("--shelves", "n_shelves", shelves), ("--carts", "n_carts", carts)):
         if value is not None:
             if not 0 <= value[0] <= value[1]:
                 raise UsageError(f"{name} needs 0 <= min <= max, got {value}")
@@ -281,16 +306,62 @@ def synth(
     typer.echo(json.dumps(dataset_stats(out)))
 
 
+RealSplit = StrEnum("RealSplit", ["train", "heldout"])
+RealKind = StrEnum("RealKind", ["negatives", "composites"])
+
+
+@app.command()
+def composite(
+    out: Annotated[Path, typer.Option(help="Output folder: one new dataset per real file "
+                                           "(OUT/tum_fr1_xyz, OUT/hrt1, ...).")],
+    real: Annotated[Path, typer.Option(help="The real recordings (../shared/real/README.md).")]
+    = Path(__file__).parents[1] / ".." / "shared" / "real",
+    split: Annotated[RealSplit, typer.Option(
+        help="train, or heldout (frames never to train on; docs/real-data.md).")]
+    = RealSplit.train,
+    kind: Annotated[RealKind, typer.Option(
+        help="negatives: the real frames as robot-free frames; composites: the robot "
+             "rendered onto their floors.")] = RealKind.composites,
+    per_frame: Annotated[int, typer.Option(min=1, help="Composites: placements per real "
+                                                       "frame.")] = 3,
+    seed: Annotated[int, typer.Option(help="Random seed: the same seed, identical files.")] = 0,
+    robot: Annotated[str, typer.Option(help="Built-in robot profile name or a profile JSON path.")]
+    = "husky_iiwa",
+) -> None:
+    """Turn real depth frames into datasets: real negatives, or the robot composited in."""
+    if not real.is_dir():
+        raise UsageError(f"--real {real}: no such directory")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+
+    from robocal.model.composite import write_composites, write_real_negatives
+
+    # An existing output, an unknown robot, a folder without the real files.
+    with _refused(FileExistsError, FileNotFoundError, ValueError):
+        if kind is RealKind.negatives:
+            summary = write_real_negatives(out, real, split.value, profile=robot)
+        else:
+            summary = write_composites(out, real, split.value, per_frame=per_frame, seed=seed,
+                                       profile=robot)
+    for name, d in summary["datasets"].items():
+        typer.echo(f"{name}: {d['frames']} frames -> {d['path']}")
+    for name, why in summary["left_out"].items():
+        typer.echo(f"{name}: left out ({why})")
+    typer.echo(f"{summary['frames']} frames in {summary['seconds']:.1f} s")
+
+
 @app.command()
 def train(
-    data: Annotated[Path, typer.Option(help="Training dataset directory.")],
+    data: Annotated[list[Path], typer.Option(
+        help="Training dataset directory; repeat it to train on several together (their "
+             "sensors may differ).")],
     out: Annotated[Path, typer.Option(help="Run directory: checkpoints, metrics, loss curve.")],
     config: Annotated[TrainConfigName, typer.Option(
         help="paper (the seed paper's schedule) or cpu.")] = TrainConfigName.cpu,
     resume: Annotated[bool, typer.Option(help="Go on from OUT/last.pt.")] = False,
     device: Annotated[Device, typer.Option(help="Where to train.")] = Device.auto,
-    val: Annotated[Path | None, typer.Option(help="Validation dataset (best.pt by its loss).")]
-    = None,
+    val: Annotated[list[Path] | None, typer.Option(
+        help="Validation dataset (best.pt by its loss); may be repeated.")] = None,
     heading: Annotated[Heading | None, typer.Option(help="Override the heading head.")]
     = None,
     iterations: Annotated[int | None, typer.Option(min=1, help="Override the schedule's "
@@ -307,9 +378,10 @@ def train(
 ) -> None:
     """Train the detector on a dataset (Ctrl-C checkpoints; --resume goes on)."""
     # Everything the user gave is checked before the run directory is created.
-    _dataset(data, "--data")
-    if val is not None:
-        _dataset(val, "--val")
+    for d in data:
+        _dataset(d, "--data")
+    for v in val or []:
+        _dataset(v, "--val")
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a directory")
     dev = _device(device)
@@ -320,7 +392,7 @@ def train(
     train_over = {k: v for k, v in {"iterations": iterations, "threads": threads, "lr": lr,
                                     "time_budget_min": time_budget}.items() if v is not None}
     with _refused(FileExistsError, ValueError):  # OUT/last.pt without --resume, no labels
-        res = run_train(data, config.value, out, resume=resume, device=dev, val_dir=val,
+        res = run_train(data, config.value, out, resume=resume, device=dev, val_dir=val or None,
                         max_minutes=max_minutes, model_overrides=model_over,
                         train_overrides=train_over or None, init_from=init)
     typer.echo(f"stopped ({res.stopped}) at iteration {res.iteration}; last: {res.last}"
@@ -329,7 +401,8 @@ def train(
 
 @app.command("eval")
 def eval_(
-    data: Annotated[Path, typer.Option(help="Labelled dataset directory.")],
+    data: Annotated[list[Path], typer.Option(
+        help="Labelled dataset directory; repeat it to pool several (one AP over all).")],
     checkpoint: Annotated[Path | None, typer.Option(help="Default: the shipped weights.")]
     = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the metrics here.")]
@@ -348,7 +421,8 @@ def eval_(
 ) -> None:
     """Score the detector, alone and after refinement + verification: AP@0.25/0.5, recall,
     pose and heading errors, heading flips, false positives raw and verified, latency."""
-    _dataset(data, "--data")
+    for d in data:
+        _dataset(d, "--data")
     _new_file(json_out, "--json")
     _checkpoint(checkpoint)
     dev = _device(device)
@@ -361,9 +435,11 @@ def eval_(
         import torch
 
         torch.set_num_threads(threads)
-    context = {"data": str(data), "checkpoint": str(checkpoint or "default")}
+    context = {"data": str(data[0]) if len(data) == 1 else [str(d) for d in data],
+               "checkpoint": str(checkpoint or "default")}
     with Progress() as bar:
-        task = bar.add_task("evaluating", total=limit or len(list((data / "frames").glob("*"))))
+        total = sum(min(limit or 1 << 62, len(list((d / "frames").glob("*")))) for d in data)
+        task = bar.add_task("evaluating", total=total)
         advance = lambda n: bar.advance(task, n)  # noqa: E731
         if verify:
             ev = evaluate_fit(data, checkpoint, device=dev, min_points=min_points, limit=limit,

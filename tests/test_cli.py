@@ -121,7 +121,7 @@ def test_help_lists_every_command_and_the_exit_codes() -> None:
     res = robocal("--help")
     assert res.returncode == 0, res.stderr
     commands = [c.name or c.callback.__name__ for c in app.registered_commands]
-    assert len(commands) == 12  # ... relay
+    assert len(commands) == 13  # ... relay, composite
     for name in commands:
         assert f"  {name} " in res.stdout, name
     assert "Exit codes" in res.stdout and "130" in res.stdout

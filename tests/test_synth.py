@@ -116,8 +116,10 @@ def _points_at_the_robots_place(ds: Dataset, i: int) -> int:
 
 def test_decoys_stand_where_the_robot_would_be(tmp_path):
     # The same rooms (the decoy is drawn after everything else): with the decoy the robot's
-    # empty place is occupied, without it that place is bare floor.
-    cfg = dict(p_robot_absent=1.0, frames_per_sequence=2, p_look_away=0.0, p_partial=0.0)
+    # empty place is occupied, without it that place is bare floor. Within the long-throw
+    # range (synth-3's default distances reach past it, where nothing is counted).
+    cfg = dict(p_robot_absent=1.0, frames_per_sequence=2, p_look_away=0.0, p_partial=0.0,
+               distance_m=(0.9, 4.0))
     generate(tmp_path / "with", 6, seed=3, cfg=SynthConfig(p_decoy=1.0, **cfg))
     generate(tmp_path / "without", 6, seed=3, cfg=SynthConfig(**cfg))
     with_, without = Dataset(tmp_path / "with"), Dataset(tmp_path / "without")

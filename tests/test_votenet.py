@@ -393,3 +393,42 @@ def test_fine_tune_starts_from_the_given_weights(tmp_path: Path) -> None:
     assert convs
     for k in convs:
         torch.testing.assert_close(a["model"][k], b["model"][k])
+
+
+def test_training_on_datasets_of_different_sensors(tmp_path: Path) -> None:
+    """Several datasets train together, each frame decoded with its own dataset's LUT."""
+    from robocal.model.checkpoint import read_checkpoint
+    from robocal.model.train import TrainingSamples, train
+
+    make_dataset(tmp_path / "a", 4, seed=2)
+    # b: a pinhole sensor with planar depth, a flat wall 2 m away, no robot.
+    pin = Sensor.from_intrinsics(64, 48, 50.0, 50.0, 31.5, 23.5, depth_kind="planar")
+    b = Dataset.create(tmp_path / "b", pin, load_profile("husky_iiwa"))
+    for i in range(3):
+        b.write_frame(DepthFrame(id=f"w{i}", T_world_camera=np.eye(4), t=float(i), sequence="w",
+                                 depth=np.full((48, 64), 2000, np.uint16)))
+        b.write_label(f"w{i}", Label(status=NO_ROBOT))
+    samples = TrainingSamples([(tmp_path / "a", [0, 1, 2, 3]), (tmp_path / "b", [1, 2])],
+                              2048, None, seed=0)
+    assert len(samples) == 6
+    pts, boxes = samples[(5, 0)]  # b's frame "w2"
+    ref = Dataset(tmp_path / "b").sample(2).points
+    # Every point lies on b's wall as b's own LUT places it (a's LUT would not).
+    ref_set = {tuple(p) for p in np.round(ref, 4)}
+    assert {tuple(p) for p in np.round(pts.numpy(), 4)} <= ref_set
+    assert boxes.shape == (0, 7)
+    res = train([tmp_path / "a", tmp_path / "b"], "cpu", tmp_path / "run", device="cpu",
+                num_workers=0, model_overrides=_tiny_overrides(), progress=False,
+                val_dir=[tmp_path / "b"],
+                train_overrides={"iterations": 4, "batch_size": 2, "val_every": 2,
+                                 "ckpt_every": 2, "augment": _no_aug()})
+    meta = read_checkpoint(res.last)["meta"]
+    assert meta["data_dir"] == [str(tmp_path / "a"), str(tmp_path / "b")]
+    assert meta["train_frames"] == 7 and res.best is not None
+    with pytest.raises(ValueError, match="profile"):
+        other = load_profile("husky_iiwa").to_dict() | {"name": "other"}
+        from robocal.model.profiles import RobotProfile
+
+        Dataset.create(tmp_path / "c", pin, RobotProfile.from_dict(other))
+        train([tmp_path / "a", tmp_path / "c"], "cpu", tmp_path / "run2", device="cpu",
+              num_workers=0, model_overrides=_tiny_overrides(), progress=False)
