@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from robocal.model.dataset import Dataset
-from robocal.model.evaluate import _finite, evaluate_fit
+from robocal.model.evaluate import evaluate_fit, json_safe
 from robocal.model.synth import SynthConfig, generate
 
 
@@ -56,9 +56,9 @@ def main() -> None:
     for ck in args.checkpoint or [None]:
         ev = evaluate_fit(data, ck)
         name = str(ck or "default")
-        out["checkpoints"][name] = {"detector": _finite(asdict(ev.detector)),
-                                    "verified": _finite(asdict(ev.verified)),
-                                    "fit_ms_median": _finite(ev.fit_ms_median)}
+        out["checkpoints"][name] = {"detector": json_safe(asdict(ev.detector)),
+                                    "verified": json_safe(asdict(ev.verified)),
+                                    "fit_ms_median": json_safe(ev.fit_ms_median)}
         print(f"## {name}\n{ev.detector.table()}\n\n{ev.table()}\n")
     if args.json:
         args.json.write_text(json.dumps(out, indent=2, allow_nan=False))

@@ -249,25 +249,26 @@ def write_fit_json(ev: FitEvaluation, path: str | Path, **context) -> None:
 
     # The detector's metrics at the top level, as write_json writes them (earlier files and
     # their readers stay valid); what verification adds beside them.
-    doc = {**context, **_finite(asdict(ev.detector)), "joints": ev.joints,
-           "verified": _finite(asdict(ev.verified)),
-           "fit_ms_median": _finite(ev.fit_ms_median), "fit_ms_p90": _finite(ev.fit_ms_p90),
+    doc = {**context, **json_safe(asdict(ev.detector)), "joints": ev.joints,
+           "verified": json_safe(asdict(ev.verified)),
+           "fit_ms_median": json_safe(ev.fit_ms_median), "fit_ms_p90": json_safe(ev.fit_ms_p90),
            "fp_verified_frames": ev.fp_verified_frames}
     write_atomic(Path(path), json.dumps(doc, indent=2, allow_nan=False).encode())
 
 
-def _finite(v):  # NaN (nothing to measure) is not JSON: null
+def json_safe(v):
+    """NaN (nothing to measure) is not JSON: null, in nested dicts and lists too."""
     if isinstance(v, dict):
-        return {k: _finite(x) for k, x in v.items()}
+        return {k: json_safe(x) for k, x in v.items()}
     if isinstance(v, list):
-        return [_finite(x) for x in v]
+        return [json_safe(x) for x in v]
     return None if isinstance(v, float) and not np.isfinite(v) else v
 
 
 def write_json(metrics: Metrics, path: str | Path, **context) -> None:
     from robocal.model.dataset import write_atomic
 
-    doc = {k: _finite(v) for k, v in {**context, **asdict(metrics)}.items()}
+    doc = {k: json_safe(v) for k, v in {**context, **asdict(metrics)}.items()}
     write_atomic(Path(path), json.dumps(doc, indent=2, allow_nan=False).encode())
 
 
@@ -281,6 +282,10 @@ class FitEvaluation:
     fit_ms_p90: float
     fp_verified_frames: int  # empty frames with any verified detection
     joints: bool  # whether the arm's joint positions were given to the fit
+    # Per frame, for pooling evaluations (pool_fit): detector and verified results, fit times.
+    raw_results: list[FrameResult] = field(default_factory=list, repr=False)
+    verified_results: list[FrameResult] = field(default_factory=list, repr=False)
+    fit_ms: list[float] = field(default_factory=list, repr=False)
 
     def table(self) -> str:
         d, v = self.detector, self.verified
@@ -343,8 +348,26 @@ def evaluate_fit(data: DataRoots, checkpoint: str | Path | None = None, device: 
         raw.append(res)
         ver.append(FrameResult(boxes=np.array(vboxes).reshape(-1, 7), scores=np.array(vscores),
                                gt=sample.boxes, gt_hard=res.gt_hard))
-    vm = compute_metrics(ver, prof.box_center_base)
-    return FitEvaluation(detector=compute_metrics(raw, prof.box_center_base), verified=vm,
-                         fit_ms_median=float(np.median(fit_ms)) if fit_ms else float("nan"),
-                         fit_ms_p90=float(np.percentile(fit_ms, 90)) if fit_ms else float("nan"),
-                         fp_verified_frames=fp_verified, joints=joints)
+    return _fit_evaluation(raw, ver, fit_ms, fp_verified, joints, prof.box_center_base)
+
+
+def _fit_evaluation(raw: list[FrameResult], ver: list[FrameResult], fit_ms: list[float],
+                    fp_verified: int, joints: bool, center_base: np.ndarray) -> FitEvaluation:
+    nan = float("nan")
+    return FitEvaluation(detector=compute_metrics(raw, center_base),
+                         verified=compute_metrics(ver, center_base),
+                         fit_ms_median=float(np.median(fit_ms)) if fit_ms else nan,
+                         fit_ms_p90=float(np.percentile(fit_ms, 90)) if fit_ms else nan,
+                         fp_verified_frames=fp_verified, joints=joints, raw_results=raw,
+                         verified_results=ver, fit_ms=fit_ms)
+
+
+def pool_fit(evs: Sequence[FitEvaluation], center_base: np.ndarray) -> FitEvaluation:
+    """Several evaluations as one: one ranking for AP over all their frames (as evaluating
+    their datasets together would give, without running the detector again)."""
+    if not evs or len({e.joints for e in evs}) != 1:
+        raise ValueError("pool_fit needs evaluations, all with joints or all without")
+    return _fit_evaluation([r for e in evs for r in e.raw_results],
+                           [r for e in evs for r in e.verified_results],
+                           [t for e in evs for t in e.fit_ms],
+                           sum(e.fp_verified_frames for e in evs), evs[0].joints, center_base)

@@ -157,6 +157,14 @@ class SynthConfig:
         if self.tof not in ("full", "basic"):
             raise ValueError(f"tof must be 'full' or 'basic', got {self.tof!r}")
 
+    @classmethod
+    def synth2(cls, **overrides) -> SynthConfig:
+        """synth-2's rooms and sensor (what the v1 weights trained on): no people, occluders,
+        shelves or carts, the basic artefacts, 0.9-4 m; ``overrides`` replace fields."""
+        return cls(**{"tof": "basic", "n_people": (0, 0), "p_occluder": 0.0,
+                      "n_shelves": (0, 0), "n_carts": (0, 0), "distance_m": (0.9, 4.0),
+                      **overrides})
+
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
     """T_map_camera of an OpenCV camera at ``eye`` looking at ``target`` (map z up)."""

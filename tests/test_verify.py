@@ -41,9 +41,10 @@ def fitter(profile) -> PoseFitter:
 def arm_moving(tmp_path_factory: pytest.TempPathFactory) -> Dataset:
     """Clean frames (no sensor artefacts) of the robot with its arm moving: geometry alone."""
     out = tmp_path_factory.mktemp("verify") / "arm"
-    generate(out, 8, seed=31, cfg=SynthConfig(arm="random", artefacts=False, p_robot_absent=0.0,
-                                              p_look_away=0.0, p_partial=0.0,
-                                              frames_per_sequence=4))
+    # synth-2's rooms: no person or occluder stands in front of the robot
+    generate(out, 8, seed=31, cfg=SynthConfig.synth2(arm="random", artefacts=False,
+                                                     p_robot_absent=0.0, p_look_away=0.0,
+                                                     p_partial=0.0, frames_per_sequence=4))
     return Dataset(out)
 
 
@@ -51,8 +52,8 @@ def arm_moving(tmp_path_factory: pytest.TempPathFactory) -> Dataset:
 def decoys(tmp_path_factory: pytest.TempPathFactory) -> Dataset:
     """Robot-free rooms, each with a look-alike where the robot would stand."""
     out = tmp_path_factory.mktemp("verify") / "decoys"
-    generate(out, 12, seed=32, cfg=SynthConfig(p_robot_absent=1.0, p_decoy=1.0,
-                                               frames_per_sequence=2))
+    generate(out, 12, seed=32, cfg=SynthConfig.synth2(p_robot_absent=1.0, p_decoy=1.0,
+                                                      frames_per_sequence=2))
     return Dataset(out)
 
 
@@ -189,3 +190,20 @@ def test_a_real_robot_free_frame_the_detector_fires_on_does_not_verify(fitter) -
     assert dets and dets[0].score > 0.9  # the detector alone is fooled
     for d in dets:
         assert not fitter.fit(pts, d.T_upright_base).verified
+
+
+def test_pooled_evaluations_equal_evaluating_the_datasets_together(arm_moving: Dataset,
+                                                                   decoys: Dataset) -> None:
+    """A held-out set spans datasets (lenses, sensors): pooling per-dataset evaluations gives
+    what one evaluation over all of them gives, one AP ranking over every frame."""
+    from robocal.model.evaluate import evaluate_fit, pool_fit
+
+    both = evaluate_fit([arm_moving.root, decoys.root])
+    parts = [evaluate_fit(arm_moving.root), evaluate_fit(decoys.root)]
+    pooled = pool_fit(parts, load_profile().box_center_base)
+    for a, b in ((both.detector, pooled.detector), (both.verified, pooled.verified)):
+        assert a.frames == b.frames == len(arm_moving) + len(decoys)
+        assert a.ap50 == pytest.approx(b.ap50) and a.fp_empty_frames == b.fp_empty_frames
+        assert a.pos_err_median_m == pytest.approx(b.pos_err_median_m)
+    assert both.fp_verified_frames == pooled.fp_verified_frames
+    assert pooled.detector.empty_frames == parts[1].detector.empty_frames
