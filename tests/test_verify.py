@@ -173,11 +173,15 @@ def test_profile_of_ones_own_robot_gets_its_model(tmp_path: Path, profile) -> No
 
 
 def test_a_real_robot_free_frame_the_detector_fires_on_does_not_verify(fitter) -> None:
-    """Real depth (TUM fr1_plant, tests/data/README.md): the detector's most confident false
-    detection there (0.999) fails verification, at every detection it gives."""
+    """Real depth (TUM fr1_plant, tests/data/README.md): version 1's most confident false
+    detection there (0.999) fails verification, at every detection it gives. The test pins
+    version 1 (kept in model/weights/), the detector known to be fooled there; how often the
+    shipped one fires on held-out real frames such as this one (frame 33, held out from
+    training) is measured in docs/model-card.md, not asserted here."""
     from robocal.geometry.sensors import Sensor
     from robocal.geometry.transforms import transform_points
     from robocal.geometry.upright import T_world_upright
+    from robocal.model.detector import DEFAULT_WEIGHTS
 
     z = np.load(Path(__file__).parent / "data" / "tum_fr1_plant_one_frame.npz")
     K = z["K"]
@@ -186,7 +190,7 @@ def test_a_real_robot_free_frame_the_detector_fires_on_does_not_verify(fitter) -
     T_wc = z["cam2world"].astype(np.float64)
     T_wu = T_world_upright(T_wc, z["world_up"])
     pts = transform_points(inv_T(T_wu) @ T_wc, sensor.points(z["depth_mm"])).astype(np.float32)
-    dets = Detector.load().detect(pts)
+    dets = Detector.load(DEFAULT_WEIGHTS.with_name("husky_iiwa-v1.pt")).detect(pts)
     assert dets and dets[0].score > 0.9  # the detector alone is fooled
     for d in dets:
         assert not fitter.fit(pts, d.T_upright_base).verified
