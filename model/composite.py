@@ -389,6 +389,11 @@ class CompositeConfig:
     inside_clearance_m: float = 0.06  # above the floor (its noise is not furniture)
     min_visible_points: int = 1000
     view_margin: float = 0.25  # base origins up to this share of the image outside it
+    # The share of the robot's box (its 8 corners and centre) that must project into the
+    # image. 0: any placement that leaves min_visible_points in view (a narrow-FOV recording's
+    # floor shows mostly at the image's edges, so most robots are then cut by the frame);
+    # 1: the whole box in view, as a headset user looking at the robot sees it.
+    min_box_in_view: float = 0.0
     # Kinect-like structured light: noise in disparity (so sigma_z grows with z^2: 1.4 mm at
     # 1 m, Khoshelham & Elberink 2012), disparity quantised to 1/8 pixel, a 7.5 cm baseline.
     baseline_m: float = 0.075
@@ -505,6 +510,21 @@ class Compositor:
             hit |= np.all((cand >= lo) & (cand <= hi), axis=1)
         return int(hit.sum())
 
+    def _box_in_view(self, T_cam_base: np.ndarray) -> float:
+        """The share of the robot box's 8 corners and centre in front of the camera and
+        inside the image."""
+        prof, K = self.profile, self.rf.K
+        assert K is not None
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
+                         + [[0, 0, 0]], dtype=np.float64)
+        corners_b = prof.box_center_base + 0.5 * signs * prof.box_size
+        P = transform_points(T_cam_base, corners_b)
+        h, w = self.rf.depth.shape[1:]
+        z = np.maximum(P[:, 2], 1e-9)
+        col, row = K[0, 0] * P[:, 0] / z + K[0, 2], K[1, 1] * P[:, 1] / z + K[1, 2]
+        inside = (P[:, 2] > 0.1) & (col >= 0) & (col <= w - 1) & (row >= 0) & (row <= h - 1)
+        return float(inside.mean())
+
     def _noise(self, z: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Kinect-like depth on the robot's pixels (metres, 0 = no return)."""
         cfg, fx = self.cfg, float(self.rf.K[0, 0])  # type: ignore[index]
@@ -554,6 +574,8 @@ class Compositor:
             if not cfg.distance_m[0] <= dist <= cfg.distance_m[1]:
                 continue
             T_gb = make_T(rot_z(yaw), [xy[0], xy[1], 0.0])
+            if cfg.min_box_in_view > 0 and self._box_in_view(T_cg @ T_gb) < cfg.min_box_in_view:
+                continue
             sc.set_robot_pose(T_gb)
             sc.set_joints(joints)
             inside = self._inside(P_g)

@@ -327,6 +327,10 @@ def composite(
     seed: Annotated[int, typer.Option(help="Random seed: the same seed, identical files.")] = 0,
     robot: Annotated[str, typer.Option(help="Built-in robot profile name or a profile JSON path.")]
     = "husky_iiwa",
+    box_in_view: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="Composites: the share of the robot's box (8 corners and centre) "
+                               "that must lie in the image (0: any placement with enough "
+                               "points in view; 1: the whole box).")] = 0.0,
 ) -> None:
     """Turn real depth frames into datasets: real negatives, or the robot composited in."""
     if not real.is_dir():
@@ -341,8 +345,11 @@ def composite(
         if kind is RealKind.negatives:
             summary = write_real_negatives(out, real, split.value, profile=robot)
         else:
+            from robocal.model.composite import CompositeConfig
+
             summary = write_composites(out, real, split.value, per_frame=per_frame, seed=seed,
-                                       profile=robot)
+                                       profile=robot,
+                                       cfg=CompositeConfig(min_box_in_view=box_in_view))
     for name, d in summary["datasets"].items():
         typer.echo(f"{name}: {d['frames']} frames -> {d['path']}")
     for name, why in summary["left_out"].items():

@@ -189,3 +189,20 @@ def test_bad_input(real_dir: Path, tmp_path: Path) -> None:
                             "--kind", "negatives"])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "o" / "tum_fr1_plant" / "meta.json").is_file()
+
+
+def test_box_in_view_keeps_the_whole_robot_in_the_image(real_file: C.RealFile) -> None:
+    """min_box_in_view 1: every corner of the robot's box projects into the image (a user
+    looking at the robot), where the default lets the frame's edge cut it."""
+    prof = load_profile("husky_iiwa")
+    cfg = C.CompositeConfig(min_box_in_view=1.0, attempts=400)
+    with C.Compositor(real_file, prof, cfg) as comp:
+        placed = [comp.place(0, np.random.default_rng([11, k])) for k in range(2)]
+        for c in placed:
+            assert c is not None
+            T_cam_base = np.linalg.inv(c.T_world_camera) @ c.T_world_base
+            assert comp._box_in_view(T_cam_base) == 1.0
+    with C.Compositor(real_file, prof) as comp:  # the default: the frame's edge may cut it
+        shares = [comp._box_in_view(np.linalg.inv(d.T_world_camera) @ d.T_world_base)
+                  for k in range(6) if (d := comp.place(0, np.random.default_rng([12, k])))]
+    assert shares and min(shares) < 1.0
