@@ -86,7 +86,7 @@ def rows(ev: FitEvaluation) -> dict[str, tuple[str, str]]:
 def markdown(docs: list[dict]) -> str:
     """The model card's table from eval JSONs (this script's): a row per set and metric, the
     detector alone for each weights, then after verification for each."""
-    names = [n for d in docs for n in d["checkpoints"]]
+    names = list(dict.fromkeys(n for d in docs for n in d["checkpoints"]))
     res: dict[str, dict[str, dict]] = {}
     for d in docs:
         for set_name, per in d["results"].items():
