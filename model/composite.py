@@ -494,7 +494,7 @@ class Compositor:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _inside(self, P_g: np.ndarray) -> int:
+    def _inside(self, P_floor: np.ndarray) -> int:
         """Real points inside any of the robot's links' boxes (furniture it would stand in)."""
         sc, p = self.scene, self.scene.p
         boxes = []
@@ -504,7 +504,7 @@ class Compositor:
                 boxes.append((np.maximum(lo, [-1e9, -1e9, self.cfg.inside_clearance_m]), hi))
         lo_all = np.min([b[0] for b in boxes], axis=0)
         hi_all = np.max([b[1] for b in boxes], axis=0)
-        cand = P_g[np.all((P_g >= lo_all) & (P_g <= hi_all), axis=1)]
+        cand = P_floor[np.all((P_floor >= lo_all) & (P_floor <= hi_all), axis=1)]
         hit = np.zeros(len(cand), dtype=bool)
         for lo, hi in boxes:
             hit |= np.all((cand >= lo) & (cand <= hi), axis=1)
@@ -555,33 +555,34 @@ class Compositor:
         assert K is not None
         h, w = rf.depth[i].shape
         real = rf.depth[i]
-        T_cg = T_cam_floor(floor)
-        T_gc = inv_T(T_cg)
-        P_g = transform_points(T_gc, rf.sensor.points(real).astype(np.float64))
-        cam_h = float(T_gc[2, 3])
+        T_camera_floor = T_cam_floor(floor)
+        T_floor_camera = inv_T(T_camera_floor)
+        P_floor = transform_points(T_floor_camera, rf.sensor.points(real).astype(np.float64))
+        cam_h = float(T_floor_camera[2, 3])
         m = cfg.view_margin
         for attempt in range(1, cfg.attempts + 1):
             col = rng.uniform(-m * w, (1 + m) * w)
             row = rng.uniform(-m * h, (1 + m) * h)
             yaw = float(rng.uniform(-np.pi, np.pi))
             joints = sc.arm_path(rng, 1)[0]
-            ray = T_gc[:3, :3] @ np.array([(col - K[0, 2]) / K[0, 0], (row - K[1, 2]) / K[1, 1],
-                                           1.0])
+            ray_camera = np.array([(col - K[0, 2]) / K[0, 0], (row - K[1, 2]) / K[1, 1], 1.0])
+            ray = T_floor_camera[:3, :3] @ ray_camera
             if ray[2] >= -1e-6:
                 continue  # above the horizon: never meets the floor
-            xy = (T_gc[:3, 3] + ray * (-cam_h / ray[2]))[:2]
-            dist = float(np.linalg.norm(xy - T_gc[:2, 3]))
+            xy = (T_floor_camera[:3, 3] + ray * (-cam_h / ray[2]))[:2]
+            dist = float(np.linalg.norm(xy - T_floor_camera[:2, 3]))
             if not cfg.distance_m[0] <= dist <= cfg.distance_m[1]:
                 continue
-            T_gb = make_T(rot_z(yaw), [xy[0], xy[1], 0.0])
-            if cfg.min_box_in_view > 0 and self._box_in_view(T_cg @ T_gb) < cfg.min_box_in_view:
+            T_floor_base = make_T(rot_z(yaw), [xy[0], xy[1], 0.0])
+            if (cfg.min_box_in_view > 0 and self._box_in_view(T_camera_floor @ T_floor_base)
+                    < cfg.min_box_in_view):
                 continue
-            sc.set_robot_pose(T_gb)
+            sc.set_robot_pose(T_floor_base)
             sc.set_joints(joints)
-            inside = self._inside(P_g)
+            inside = self._inside(P_floor)
             if inside > cfg.max_inside_points:
                 continue
-            rdist, ids = sc.render(T_gc)
+            rdist, ids = sc.render(T_floor_camera)
             hit = np.isin(ids, list(sc.robot_ids)) & np.isfinite(rdist) & rf.live_area
             if hit.sum() < cfg.min_visible_points:
                 continue
@@ -599,10 +600,10 @@ class Compositor:
                                  & (dm <= rf.sensor.max_m)))
             if visible < cfg.min_visible_points:
                 continue
-            T_wc = T_WORLD_FLOOR @ T_gc
+            T_wc = T_WORLD_FLOOR @ T_floor_camera
             return Composite(
                 depth=out, robot_mask=wins, T_world_camera=T_wc,
-                T_world_base=T_WORLD_FLOOR @ T_gb, T_floor_base=T_gb, joints=joints,
+                T_world_base=T_WORLD_FLOOR @ T_floor_base, T_floor_base=T_floor_base, joints=joints,
                 visible_points=visible,
                 placement={"floor_xy_m": [float(xy[0]), float(xy[1])], "yaw": yaw,
                            "distance_m": dist, "attempts": attempt, "inside_points": inside,

@@ -396,7 +396,6 @@ def train(
     if not len(train_set):
         raise ValueError(f"{', '.join(map(str, data_dirs))}: no frames with a usable label "
                          "(labelled / no_robot)")
-    train_idx = train_set.items
     val_loader = None
     if val_datasets:
         val_sources = [(d, usable_indices(x)) for d, x in zip(val_dirs, val_datasets, strict=True)]
@@ -415,7 +414,7 @@ def train(
                                         for j in range(0, len(keys), tcfg.batch_size)],
                 collate_fn=collate, num_workers=tcfg.num_workers)
 
-    iters_per_epoch = len(epoch_batches(len(train_idx), tcfg.batch_size, 0, tcfg.seed))
+    iters_per_epoch = len(epoch_batches(len(train_set), tcfg.batch_size, 0, tcfg.seed))
     total = tcfg.iterations if tcfg.iterations is not None else tcfg.epochs * iters_per_epoch
     budget = 60 * tcfg.time_budget_min if tcfg.time_budget_min else None
     sched = Schedule(tcfg, total, budget)
@@ -445,7 +444,7 @@ def train(
                 "total_iterations": total, "iters_per_epoch": iters_per_epoch,
                 "best_val": best_val if best_val < math.inf else None,
                 "data_dir": _meta_roots(data_dirs), "val_dir": _meta_roots(val_dirs),
-                "train_frames": len(train_idx), "device": str(dev), "params": n_params,
+                "train_frames": len(train_set), "device": str(dev), "params": n_params,
                 "init_from": str(init_from) if init_from is not None else None}
 
     def save_last() -> None:
@@ -482,7 +481,7 @@ def train(
     with StopFlag() as stop:
         while not sched.done() and stopped == "done":
             epoch = sched.iteration // iters_per_epoch
-            batches = epoch_batches(len(train_idx), tcfg.batch_size, epoch, tcfg.seed)
+            batches = epoch_batches(len(train_set), tcfg.batch_size, epoch, tcfg.seed)
             batches = batches[sched.iteration % iters_per_epoch:]  # resume mid-epoch
             loader = DataLoader(train_set, batch_sampler=batches, collate_fn=collate,
                                 num_workers=tcfg.num_workers, pin_memory=dev.type == "cuda")
