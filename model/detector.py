@@ -7,7 +7,8 @@
 ``detect`` also takes a list of clouds and runs them as one batch. Each cloud is subsampled to
 the config's ``infer_points`` with an RNG seeded afresh per cloud, so the same cloud always
 gives the same answer. Proposals below ``score_threshold`` are dropped, the rest go through
-oriented NMS (robocal.geometry.boxes.nms).
+oriented NMS (robocal.geometry.boxes.nms). A network with a second stage (``cfg.roi``) then
+judges and refines the best of them on the whole cloud (model/votenet.py), and NMS runs again.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "husky_iiwa.pt"
 
 @dataclass
 class Detection:
-    score: float  # objectness, softmax probability
+    score: float  # objectness, softmax probability (a second stage: its own probability)
     box: np.ndarray  # (7,) [cx, cy, cz, l, w, h, yaw], upright frame
     T_upright_base: np.ndarray  # (4,4) the robot's base pose in the upright frame
 
@@ -76,27 +77,54 @@ class Detector:
                ) -> list[Detection] | list[list[Detection]]:
         """(N,3) cloud -> its detections; a list of clouds -> a list of them (one batch)."""
         single = isinstance(points, np.ndarray) and points.ndim == 2
-        clouds = [points] if single else list(points)
-        results: list[list[Detection]] = [[] for _ in clouds]
-        finite = [np.asarray(c, np.float32).reshape(-1, 3) for c in clouds]
-        finite = [c[np.isfinite(c).all(axis=1)] for c in finite]
-        todo = [i for i, c in enumerate(finite) if len(c) > 0]  # an empty cloud: no robot
+        clouds = [np.asarray(c, np.float32).reshape(-1, 3) for c in
+                  ([points] if single else list(points))]
+        finite = [c[np.isfinite(c).all(axis=1)] for c in clouds]
+        results = []
+        for cloud, (first, floor) in zip(finite, self.first_stage(finite), strict=True):
+            if self.model.roi is not None and first:
+                first = self._second_stage(cloud, floor, first)
+            results.append(first)
+        return results[0] if single else results
+
+    def first_stage(self, clouds: Sequence[np.ndarray]) -> list[tuple[list[Detection], float]]:
+        """Finite (N,3) clouds -> each one's first-stage detections (vote clusters, NMS) and
+        its floor z, as one batch. An empty cloud: no detections, floor 0."""
+        results: list[tuple[list[Detection], float]] = [([], 0.0) for _ in clouds]
+        todo = [i for i, c in enumerate(clouds) if len(c) > 0]  # an empty cloud: no robot
         if todo:
             # Without infer_points (the paper tests whole clouds) pad to the largest cloud
             # with repeats of each cloud's own points.
-            n = self.cfg.infer_points or max(len(finite[i]) for i in todo)
+            n = self.cfg.infer_points or max(len(clouds[i]) for i in todo)
             # A generator seeded afresh per cloud: the same cloud always gives the same answer.
             seed = self.cfg.infer_seed
-            xyz = np.stack([subsample(finite[i], n, np.random.default_rng(seed))
+            xyz = np.stack([subsample(clouds[i], n, np.random.default_rng(seed))
                             for i in todo])  # (B,n,3)
             with torch.inference_mode():
                 out = self.model(torch.from_numpy(xyz).to(self.device))
                 boxes, scores = self.model.decode(out)  # (B,P,7), (B,P)
             boxes_np = boxes.double().cpu().numpy()
             scores_np = scores.double().cpu().numpy()
+            floors = out["floor"].double().cpu().numpy()
             for b, i in enumerate(todo):
-                results[i] = self._postprocess(boxes_np[b], scores_np[b])
-        return results[0] if single else results
+                results[i] = (self._postprocess(boxes_np[b], scores_np[b]), float(floors[b]))
+        return results
+
+    def _second_stage(self, points: np.ndarray, floor: float,
+                      first: list[Detection]) -> list[Detection]:
+        """The best roi_proposals first-stage detections, judged and refined on the whole
+        cloud (N,3) (not the subsample: a far robot keeps all its points), NMS again."""
+        first = first[: self.cfg.roi_proposals]
+        boxes = torch.tensor(np.stack([d.box for d in first]), dtype=torch.float32,
+                             device=self.device)
+        scores = torch.tensor([d.score for d in first], dtype=torch.float32,
+                              device=self.device)
+        xyz = torch.from_numpy(np.ascontiguousarray(points, np.float32)).to(self.device)
+        gen = torch.Generator(device=self.device).manual_seed(self.cfg.infer_seed)
+        with torch.inference_mode():
+            boxes, scores = self.model.refine(xyz[None], torch.tensor([floor], device=self.device),
+                                              boxes, scores, gen)
+        return self._postprocess(boxes.double().cpu().numpy(), scores.double().cpu().numpy())
 
     def _postprocess(self, boxes: np.ndarray, scores: np.ndarray) -> list[Detection]:
         """(P,7), (P,) -> detections above the threshold after NMS, best first."""

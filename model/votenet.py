@@ -2,7 +2,9 @@
 
 Top to bottom: the config (``paper`` and ``cpu`` are one switch apart), the PointNet++ backbone
 (4 set abstraction + 2 feature propagation layers), the voting module, the proposal module,
-the decoding of proposals into boxes and scores, and the loss. Sizes follow votenet's
+the optional second stage (a PointNet on each proposal's points, in its own frame: robot or
+not, centre and heading corrected), the decoding of proposals into boxes and scores, and the
+losses. Sizes follow votenet's
 models/backbone_module.py, voting_module.py and proposal_module.py (facebookresearch/votenet);
 the loss follows the paper: L = 100 L_vote + L_box + 20 L_sem.
 
@@ -81,6 +83,20 @@ class VoteNetConfig:
     nms_iou: float = 0.25
     nms_pre_max: int = 64  # NMS (a Python loop) only over the best this many
     infer_seed: int = 0  # subsampling at inference is seeded, so a cloud gives one answer
+    # Second stage (off in the weights before version 3): the best roi_proposals boxes after
+    # NMS each take the points around them from the whole cloud, in the box's own frame, and
+    # a PointNet says robot or not and corrects the centre and the heading (a flipped one
+    # included). Vote clusters see the robot at 0.3-1.3 m receptive fields and pool what
+    # voted, so a robot-sized cabinet votes like a robot; the crop sees the whole shape.
+    roi: bool = False
+    roi_proposals: int = 8
+    roi_points: int = 512
+    roi_margin_xy: float = 0.3  # m beyond the box on every side
+    roi_margin_below: float = 0.2  # m below the box: the floor it stands on
+    roi_margin_top: float = 0.8  # m above the box: the arm reaching up
+    roi_mlp: tuple[int, ...] = (32, 64, 128)
+    roi_fc: tuple[int, ...] = (128, 64)
+    roi_score: str = "roi"  # "roi": the second stage's probability; "product": times stage 1's
 
     def __post_init__(self) -> None:
         n = len(self.sa_npoint)
@@ -89,6 +105,8 @@ class VoteNetConfig:
             raise ValueError("VoteNetConfig needs 4 SA layers and 2 FP layers")
         if self.heading not in ("bins", "direct"):
             raise ValueError(f"heading must be 'bins' or 'direct', got {self.heading!r}")
+        if self.roi_score not in ("roi", "product"):
+            raise ValueError(f"roi_score must be 'roi' or 'product', got {self.roi_score!r}")
 
     @property
     def seed_dim(self) -> int:
@@ -294,6 +312,111 @@ class Proposals(nn.Module):
         return out
 
 
+# -----------------------------------------------------------------------------------------
+# Second stage: each proposal's neighbourhood, in the proposal's frame, judged and refined
+
+ROI_IN = 4  # per crop point: x, y, z in the region (each in [-1, 1]), height above the floor
+
+
+def roi_region(boxes: torch.Tensor, cfg: VoteNetConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(...,7) boxes -> the crop region in each box's frame: centre (...,3) and half extents
+    (...,3). The region is the box grown by the margins; its z is not symmetric about cz."""
+    half = boxes[..., 3:6] / 2
+    lo = torch.stack([-half[..., 0] - cfg.roi_margin_xy, -half[..., 1] - cfg.roi_margin_xy,
+                      -half[..., 2] - cfg.roi_margin_below], dim=-1)
+    hi = torch.stack([half[..., 0] + cfg.roi_margin_xy, half[..., 1] + cfg.roi_margin_xy,
+                      half[..., 2] + cfg.roi_margin_top], dim=-1)
+    return (lo + hi) / 2, (hi - lo) / 2
+
+
+def roi_crop(xyz: torch.Tensor, floor: torch.Tensor, boxes: torch.Tensor, cfg: VoteNetConfig,
+             generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The points around each box, in the box's frame.
+
+    xyz (B,N,3) upright, floor (B,) its z, boxes (B,M,7) -> features (B,M,ROI_IN,K) and
+    count (B,M), the points in each region (K = cfg.roi_points). Features: the point in the
+    region's frame scaled to [-1, 1] (x forward along the box's yaw), and its height above
+    the floor / 2 m. K points drawn at random among those inside (``generator``: seeded at
+    inference, so a cloud gives one answer); fewer inside: repeated; none: zeros.
+    """
+    B, N, _ = xyz.shape
+    M, K = boxes.shape[1], cfg.roi_points
+    if N == 0:  # no point near any box: nothing inside any region
+        return (xyz.new_zeros(B, M, ROI_IN, K),
+                torch.zeros(B, M, dtype=torch.long, device=xyz.device))
+    d = xyz[:, None, :, :] - boxes[:, :, None, :3]  # (B,M,N,3)
+    c = torch.cos(boxes[..., 6])[..., None]  # (B,M,1)
+    s = torch.sin(boxes[..., 6])[..., None]
+    local = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1],
+                         d[..., 2]], dim=-1)  # rotate by -yaw: (B,M,N,3)
+    centre, half = roi_region(boxes, cfg)  # (B,M,3) each
+    local = (local - centre[:, :, None]) / half[:, :, None]
+    inside = (local.abs() <= 1).all(-1)  # (B,M,N)
+    count = inside.sum(-1)  # (B,M)
+    key = torch.rand(inside.shape, generator=generator, device=xyz.device)
+    key = torch.where(inside, key, torch.full_like(key, -1.0))
+    _, idx = key.topk(min(K, N), dim=-1)  # (B,M,k): the drawn inside points first
+    # Fewer than K inside: slot j takes the (j mod count)-th drawn point (repeats).
+    slot = torch.arange(K, device=xyz.device)[None, None] % count.clamp(min=1)[..., None]
+    idx = idx.gather(-1, slot)  # (B,M,K)
+    pts = local.gather(2, idx[..., None].expand(-1, -1, -1, 3))  # (B,M,K,3)
+    height = (xyz[..., 2] - floor[:, None])[:, None, :].expand(-1, M, -1).gather(2, idx) / 2.0
+    feats = torch.cat([pts, height[..., None]], dim=-1)
+    feats = torch.where((count > 0)[..., None, None], feats, torch.zeros_like(feats))
+    return feats.transpose(2, 3).contiguous(), count
+
+
+class RoiHead(nn.Module):
+    """A PointNet on each crop: robot logit, centre offset (box frame, m), heading correction.
+
+    The heading correction is a vector (cos d, sin d) of the angle to add to the proposal's
+    yaw: a proposal facing backwards is corrected by d = pi, so flips are learnable.
+    """
+
+    def __init__(self, cfg: VoteNetConfig) -> None:
+        super().__init__()
+        self.mlp = shared_mlp([ROI_IN, *cfg.roi_mlp], dim=1)
+        c = cfg.roi_mlp[-1]
+        fc = [2 * c + 1, *cfg.roi_fc]  # max and mean pooled, log point count
+        layers: list[nn.Module] = []
+        for c_in, c_out in zip(fc[:-1], fc[1:], strict=True):
+            layers += [nn.Linear(c_in, c_out, bias=False), nn.BatchNorm1d(c_out),
+                       nn.ReLU(inplace=True)]
+        self.fc = nn.Sequential(*layers, nn.Linear(fc[-1], 1 + 3 + 2))
+
+    def forward(self, feats: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+        """(R,ROI_IN,K), (R,) -> (R,6): logit, centre offset (3), (cos d, sin d)."""
+        f = self.mlp(feats)  # (R,C,K)
+        g = torch.cat([f.max(-1).values, f.mean(-1),
+                       torch.log1p(count.float())[:, None] / 10.0], dim=1)
+        return self.fc(g)
+
+
+def roi_apply(boxes: torch.Tensor, roi_out: torch.Tensor) -> torch.Tensor:
+    """(R,7) proposals, (R,6) RoiHead outputs -> (R,7) refined boxes (size kept)."""
+    c, s = torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])
+    d = roi_out[:, 1:4]
+    center = boxes[:, :3] + torch.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1],
+                                         d[:, 2]], dim=-1)
+    yaw = boxes[:, 6] + torch.atan2(roi_out[:, 5], roi_out[:, 4])
+    yaw = torch.remainder(yaw + math.pi, 2 * math.pi) - math.pi
+    return torch.cat([center, boxes[:, 3:6], yaw[:, None]], dim=-1)
+
+
+def roi_targets(boxes: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(R,7) proposals, (R,7) their assigned true boxes -> centre offset (R,3) in the
+    proposal's frame and heading correction (R,2) (cos d, sin d): what RoiHead regresses."""
+    c, s = torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])
+    d = gt[:, :3] - boxes[:, :3]
+    offset = torch.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], -1)
+    dyaw = gt[:, 6] - boxes[:, 6]
+    return offset, torch.stack([torch.cos(dyaw), torch.sin(dyaw)], dim=-1)
+
+
+# -----------------------------------------------------------------------------------------
+# The network
+
+
 class VoteNet(nn.Module):
     def __init__(self, cfg: VoteNetConfig) -> None:
         super().__init__()
@@ -301,6 +424,7 @@ class VoteNet(nn.Module):
         self.backbone = Backbone(cfg, in_dim=1)
         self.voting = Voting(cfg.seed_dim)
         self.proposals = Proposals(cfg)
+        self.roi = RoiHead(cfg) if cfg.roi else None
         self.register_buffer("anchor", torch.tensor(cfg.anchor_size, dtype=torch.float32))
 
     def forward(self, xyz: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -317,8 +441,26 @@ class VoteNet(nn.Module):
         seed_xyz, seed_feat = self.backbone(xyz.contiguous(), height.contiguous())
         vote_xyz, vote_feat = self.voting(seed_xyz, seed_feat)
         out = self.proposals(vote_xyz, vote_feat.contiguous())
-        out["seed_xyz"], out["vote_xyz"] = seed_xyz, vote_xyz
+        out["seed_xyz"], out["vote_xyz"], out["floor"] = seed_xyz, vote_xyz, floor
         return out
+
+    @torch.no_grad()
+    def refine(self, xyz: torch.Tensor, floor: torch.Tensor, boxes: torch.Tensor,
+               scores: torch.Tensor, generator: torch.Generator | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The second stage on one cloud: (1,N,3) the whole cloud, (1,) its floor, (M,7)
+        proposals and (M,) their scores -> (M,7) refined boxes and (M,) scores."""
+        if self.roi is None:
+            raise RuntimeError("this network has no second stage (cfg.roi is False)")
+        # Only the points near some box are cropped (a disc around each that holds its
+        # region): the draw among a region's points is as uniform, at a fraction of the cost.
+        _, half = roi_region(boxes, self.cfg)
+        reach = half[:, :2].norm(dim=-1)  # (M,): the region is centred on the box in xy
+        near = ((xyz[0, :, None, :2] - boxes[None, :, :2]).norm(dim=-1) <= reach).any(-1)
+        feats, count = roi_crop(xyz[:, near], floor, boxes[None], self.cfg, generator)
+        out = self.roi(feats[0], count[0])
+        p = torch.sigmoid(out[:, 0])
+        return roi_apply(boxes, out), p * scores if self.cfg.roi_score == "product" else p
 
     @torch.no_grad()
     def decode(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -461,4 +603,31 @@ def votenet_loss(out: dict[str, torch.Tensor], gt_boxes: torch.Tensor, gt_mask: 
     terms = {"loss": total, "vote": vote_loss, "sem": sem_loss, "box": box_loss,
              "center": center_loss, "heading": heading_loss, "size": size_loss,
              "pos_frac": posf.mean()}
+    return LossTerms(total, {k: float(v.detach()) for k, v in terms.items()})
+
+
+def roi_loss(roi_out: torch.Tensor, boxes: torch.Tensor, gt: torch.Tensor,
+             label: torch.Tensor, w_center: float = 10.0, w_heading: float = 2.0
+             ) -> LossTerms:
+    """BCE on robot-or-not plus, on positives, smooth L1 on the centre offset and heading.
+
+    roi_out (R,6), boxes (R,7) proposals, gt (R,7) the true box each is assigned (anything
+    for negatives), label (R,) 1 robot, 0 not, -1 ignored (neither near nor far).
+    """
+    eps = 1e-6
+    cls_mask = label >= 0
+    cls = F.binary_cross_entropy_with_logits(roi_out[:, 0], label.clamp(min=0).float(),
+                                             reduction="none")
+    cls_loss = torch.where(cls_mask, cls, 0.0).sum() / (cls_mask.sum() + eps)
+    pos_mask = label == 1
+    pos = pos_mask.float()
+    offset, heading = roi_targets(boxes, gt)
+    cl = F.smooth_l1_loss(roi_out[:, 1:4], offset, reduction="none", beta=0.05).sum(-1)
+    hl = F.smooth_l1_loss(roi_out[:, 4:6], heading, reduction="none", beta=0.1).sum(-1)
+    # where, not a product with the mask: a negative's gt may be anything, NaN included
+    center_loss = torch.where(pos_mask, cl, 0.0).sum() / (pos.sum() + eps)
+    heading_loss = torch.where(pos_mask, hl, 0.0).sum() / (pos.sum() + eps)
+    total = cls_loss + w_center * center_loss + w_heading * heading_loss
+    terms = {"loss": total, "cls": cls_loss, "center": center_loss, "heading": heading_loss,
+             "pos_frac": pos.mean()}
     return LossTerms(total, {k: float(v.detach()) for k, v in terms.items()})

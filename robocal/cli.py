@@ -527,6 +527,69 @@ def mix(
 
 
 @app.command()
+def crops(
+    data: Annotated[list[Path], typer.Argument(help="Datasets whose frames to crop.")],
+    out: Annotated[Path, typer.Option(help="Directory for the crops (one .npz per dataset).")],
+    checkpoint: Annotated[Path | None, typer.Option(help="The first stage (default: the "
+                                                         "shipped weights).")] = None,
+    passes: Annotated[list[int] | None, typer.Option(
+        help="Augmented passes over a dataset: once, or once per dataset in order.")] = None,
+    seed: Annotated[int, typer.Option(help="Seeds the augmentation and the jitter.")] = 0,
+) -> None:
+    """Crop every frame's first-stage proposals (and jittered true boxes) for train-roi."""
+    for d in data:
+        _dataset(d, "dataset")
+    _checkpoint(checkpoint)
+    n_pass = list(passes or [1])
+    if len(n_pass) == 1:
+        n_pass = n_pass * len(data)
+    if len(n_pass) != len(data) or min(n_pass) < 1:
+        raise UsageError(f"--passes: one count >= 1, or one per dataset ({len(data)})")
+
+    from rich.progress import Progress
+
+    from robocal.model.dataset import Dataset
+    from robocal.model.roi_train import CropConfig, build_crops
+
+    total = sum(len(Dataset(d)) * k for d, k in zip(data, n_pass, strict=True))
+    with Progress() as bar:
+        task = bar.add_task("cropping", total=total)
+        files = build_crops(data, checkpoint, out, passes=n_pass, ccfg=CropConfig(seed=seed),
+                            progress=lambda n: bar.advance(task, n))
+    for f in files:
+        typer.echo(str(f))
+
+
+@app.command("train-roi")
+def train_roi(
+    crops_dir: Annotated[list[Path], typer.Argument(help="Crops from `robocal crops` (files "
+                                                         "or directories).")],
+    out: Annotated[Path, typer.Option(help="Run directory: best.pt, last.pt, metrics.jsonl.")],
+    checkpoint: Annotated[Path | None, typer.Option(help="The first stage the crops came "
+                                                         "from (default: shipped).")] = None,
+    time_budget: Annotated[float, typer.Option(min=0.01, help="Minutes of training.")] = 30.0,
+    lr: Annotated[float, typer.Option(help="Adam's learning rate.")] = 1e-3,
+    threads: Annotated[int | None, typer.Option(min=1, help="Torch threads.")] = None,
+) -> None:
+    """Train the detector's second stage on crops; writes the first stage plus the head."""
+    for c in crops_dir:
+        if not c.exists():
+            raise UsageError(f"crops {c}: no such file or directory")
+    _checkpoint(checkpoint)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+
+    from robocal.model.detector import DEFAULT_WEIGHTS
+    from robocal.model.roi_train import RoiTrainConfig
+    from robocal.model.roi_train import train_roi as run
+
+    rcfg = RoiTrainConfig(time_budget_min=time_budget, lr=lr, threads=threads)
+    with _refused(ValueError):  # no crops in the files
+        best = run(crops_dir, checkpoint or DEFAULT_WEIGHTS, out, rcfg, log=typer.echo)
+    typer.echo(f"best: {best}")
+
+
+@app.command()
 def export(
     checkpoint: Annotated[Path, typer.Argument(help="A training checkpoint (best.pt).")],
     out: Annotated[Path, typer.Argument(help="Where to write the inference-only weights.")],

@@ -1,0 +1,302 @@
+"""Train the second stage (model/votenet.py, ``RoiHead``) on crops of a trained first stage.
+
+    from robocal.model.roi_train import build_crops, train_roi
+    build_crops(["data/a", "data/real-neg"], "weights.pt", "crops/", passes=[1, 4])
+    train_roi(["crops/"], "weights.pt", "runs/roi", time_budget_min=30)
+
+The first stage is frozen: its proposals do not change while the second stage learns, so they
+are computed once. ``build_crops`` runs the first stage over every usable frame of each
+dataset (augmented as training augments, ``passes`` times), keeps its best
+``roi_proposals`` boxes after NMS plus, on robot frames, true boxes jittered (some turned
+around: the second stage must learn to correct a flipped heading it sees seldom otherwise),
+and stores each box's crop (``roi_crop``) with its label: 1 within ``pos_dist`` of a true
+centre, 0 beyond ``neg_dist`` of all (every box of a robot-free frame), -1 between. One
+``.npz`` per dataset, written atomically; an existing one is kept (a rerun goes on).
+
+``train_roi`` trains the head on those crops (Adam, a time budget, lr / 10 at 70 % and 90 %),
+validating on a fixed twentieth of the frames, and writes the first stage's checkpoint with
+the head added and ``cfg.roi`` on: ``last.pt`` every epoch, ``best.pt`` by validation loss.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from robocal.model.augment import AugmentConfig, augment
+from robocal.model.checkpoint import read_checkpoint, save_atomic
+from robocal.model.dataset import Dataset
+from robocal.model.detector import Detector
+from robocal.model.votenet import VoteNet, VoteNetConfig, roi_crop, roi_loss
+
+
+@dataclass(frozen=True)
+class CropConfig:
+    pos_dist: float = 0.3  # m, box centre to true centre: a robot
+    neg_dist: float = 0.6  # m: not a robot; in between: ignored
+    jitter_boxes: int = 2  # jittered true boxes per robot per pass
+    jitter_xy: float = 0.12  # m, std
+    jitter_z: float = 0.05  # m, std
+    jitter_yaw_deg: float = 12.0  # std
+    flip_prob: float = 0.3  # a jittered box turned around by pi
+    seed: int = 0
+
+
+def _key(root: Path) -> int:
+    return zlib.crc32(str(root.resolve()).encode())
+
+
+def label_boxes(boxes: np.ndarray, gt: np.ndarray, ccfg: CropConfig
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(R,7) boxes, (K,7) true boxes -> label (R,) int8 (1, 0, -1) and the nearest true box
+    (R,7) (zeros where there is none)."""
+    if len(gt) == 0:
+        return np.zeros(len(boxes), np.int8), np.zeros((len(boxes), 7), np.float32)
+    dist = np.linalg.norm(boxes[:, None, :3] - gt[None, :, :3], axis=-1)  # (R,K)
+    near = dist.argmin(1)
+    d = dist[np.arange(len(boxes)), near]
+    label = np.where(d < ccfg.pos_dist, 1, np.where(d > ccfg.neg_dist, 0, -1)).astype(np.int8)
+    return label, gt[near].astype(np.float32)
+
+
+def jittered_boxes(gt: np.ndarray, n: int, rng: np.random.Generator, ccfg: CropConfig
+                   ) -> np.ndarray:
+    """(K,7) true boxes -> (K*n,7) copies moved and turned a little, some turned around."""
+    if len(gt) == 0 or n == 0:
+        return np.zeros((0, 7))
+    b = np.repeat(gt, n, axis=0).astype(np.float64)
+    b[:, :2] += rng.normal(0, ccfg.jitter_xy, (len(b), 2))
+    b[:, 2] += rng.normal(0, ccfg.jitter_z, len(b))
+    b[:, 6] += np.radians(rng.normal(0, ccfg.jitter_yaw_deg, len(b)))
+    b[:, 6] += np.pi * (rng.random(len(b)) < ccfg.flip_prob)
+    b[:, 6] = np.remainder(b[:, 6] + np.pi, 2 * np.pi) - np.pi
+    return b
+
+
+def build_crops(data: Sequence[str | Path], checkpoint: str | Path | None, out_dir: str | Path,
+                passes: Sequence[int] | None = None, ccfg: CropConfig | None = None,
+                aug: AugmentConfig | None = None, batch: int = 4,
+                progress: Callable[[int], None] | None = None) -> list[Path]:
+    """One crops file per dataset (``out_dir/<name>-<key>.npz``); see the module docstring.
+
+    passes: augmented passes per dataset (default 1 each). Returns the files.
+    """
+    ccfg, aug = ccfg or CropConfig(), aug or AugmentConfig()
+    passes = list(passes) if passes is not None else [1] * len(data)
+    if len(passes) != len(data):
+        raise ValueError("passes: one count per dataset")
+    det = Detector.load(checkpoint, device="cpu")
+    cfg = det.cfg
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    for root, n_pass in zip(map(Path, data), passes, strict=True):
+        path = out_dir / f"{root.name}-{_key(root):08x}.npz"
+        files.append(path)
+        if path.exists():
+            continue
+        ds = Dataset(root)
+        frames = [i for i in range(len(ds)) if (lb := ds.label(i)) is not None and lb.usable]
+        acc: dict[str, list[np.ndarray]] = {k: [] for k in
+                                            ("feats", "count", "boxes", "gt", "label",
+                                             "score1", "frame")}
+        jobs = [(i, p) for p in range(n_pass) for i in frames]
+        for j0 in range(0, len(jobs), batch):
+            clouds, truths = [], []
+            for i, p in jobs[j0:j0 + batch]:
+                rng = np.random.default_rng([ccfg.seed, _key(root), i, p])
+                s = ds.sample(i)
+                pts = s.points[np.isfinite(s.points).all(axis=1)]
+                if len(pts) == 0:
+                    pts = np.zeros((1, 3), np.float32)
+                pts, boxes = augment(pts, s.boxes, rng, aug)
+                clouds.append(np.ascontiguousarray(pts, np.float32))
+                truths.append((np.asarray(boxes, np.float64).reshape(-1, 7), rng, i))
+            for cloud, (first, floor), (gt, rng, i) in zip(
+                    clouds, det.first_stage(clouds), truths, strict=True):
+                props = [d.box for d in first[: cfg.roi_proposals]]
+                score1 = [d.score for d in first[: cfg.roi_proposals]]
+                jit = jittered_boxes(gt, ccfg.jitter_boxes, rng, ccfg)
+                boxes = np.concatenate([np.reshape(props, (-1, 7)), jit]).astype(np.float32)
+                if len(boxes) == 0:
+                    continue
+                score1 += [-1.0] * len(jit)  # -1: not a first-stage proposal
+                g = torch.Generator().manual_seed(int(rng.integers(2**31)))
+                feats, count = roi_crop(torch.from_numpy(cloud)[None],
+                                        torch.tensor([floor], dtype=torch.float32),
+                                        torch.from_numpy(boxes)[None], cfg, g)
+                label, near = label_boxes(boxes, gt, ccfg)
+                acc["feats"].append(feats[0].numpy().astype(np.float16))
+                acc["count"].append(count[0].numpy().astype(np.int32))
+                acc["boxes"].append(boxes)
+                acc["gt"].append(near)
+                acc["label"].append(label)
+                acc["score1"].append(np.asarray(score1, np.float32))
+                acc["frame"].append(np.full(len(boxes), i, np.int32))
+            if progress:
+                progress(len(jobs[j0:j0 + batch]))
+        arrays = {k: (np.concatenate(v) if v else np.zeros((0,))) for k, v in acc.items()}
+        tmp = path.with_name(f".{path.name}.tmp.npz")
+        np.savez(tmp, root=np.array(str(root)), key=np.array(_key(root)),
+                 crop_config=np.array(json.dumps(asdict(ccfg))), **arrays)
+        tmp.replace(path)
+    return files
+
+
+@dataclass(frozen=True)
+class RoiTrainConfig:
+    batch_size: int = 256
+    lr: float = 1e-3
+    lr_steps: tuple[float, ...] = (0.7, 0.9)  # fractions of the budget: lr / 10
+    time_budget_min: float = 30.0
+    max_epochs: int = 100
+    keep_min: float = 0.5  # each crop keeps a random share in [keep_min, 1] of its points
+    val_every_frames: int = 20  # frames whose index % this == 0 (per dataset) validate
+    w_center: float = 10.0
+    w_heading: float = 2.0
+    seed: int = 0
+    threads: int | None = None
+
+
+def load_crops(files: Sequence[str | Path]) -> dict[str, np.ndarray]:
+    """Crops files -> one dict of arrays, with ``source`` (R,) the file's index."""
+    parts = [dict(np.load(f)) for f in files]
+    parts = [p for p in parts if p["feats"].ndim == 3]
+    if not parts:
+        raise ValueError("no crops in the given files")
+    out = {k: np.concatenate([p[k] for p in parts]) for k in
+           ("feats", "count", "boxes", "gt", "label", "score1", "frame")}
+    out["source"] = np.concatenate([np.full(len(p["label"]), k) for k, p in enumerate(parts)])
+    return out
+
+
+def _dropout(feats: torch.Tensor, g: torch.Generator, keep_min: float) -> torch.Tensor:
+    """(R,C,K): each crop keeps its first round(keep * K) points (a random subset: crops are
+    drawn at random), the rest of its slots repeat them; keep uniform in [keep_min, 1]."""
+    R, _, K = feats.shape
+    keep = (keep_min + (1 - keep_min) * torch.rand(R, generator=g)) * K
+    slot = torch.arange(K)[None] % keep.long().clamp(min=1)[:, None]  # (R,K)
+    return feats.gather(2, slot[:, None, :].expand_as(feats))
+
+
+def _batches(n: int, bs: int, g: torch.Generator) -> list[torch.Tensor]:
+    order = torch.randperm(n, generator=g)
+    return [order[i:i + bs] for i in range(0, n - bs + 1, bs)] or [order]
+
+
+def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str | Path,
+              rcfg: RoiTrainConfig | None = None, log: Callable[[str], None] = print
+              ) -> Path:
+    """The first stage's checkpoint plus a trained second stage -> out_dir/best.pt, last.pt.
+
+    Returns best.pt (lowest validation loss)."""
+    rcfg = rcfg or RoiTrainConfig()
+    if rcfg.threads:
+        torch.set_num_threads(rcfg.threads)
+    # Not the hidden temporaries build_crops writes before its rename (glob matches them).
+    files = sorted(p for c in crops for p in (Path(c).glob("*.npz") if Path(c).is_dir()
+                                              else [Path(c)]) if not p.name.startswith("."))
+    data = load_crops(files)
+    base = read_checkpoint(checkpoint)
+    cfg = replace(VoteNetConfig.from_dict(base["config"]), roi=True)
+    model = VoteNet(cfg)
+    model.load_state_dict(base["model"], strict=False)  # the head is new
+    head = model.roi
+    assert head is not None
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    val = data["frame"] % rcfg.val_every_frames == 0
+    usable = data["label"] >= 0
+    t = {k: torch.from_numpy(np.asarray(v)) for k, v in data.items()}
+    train_idx = torch.from_numpy(np.flatnonzero(~val & usable))
+    val_idx = torch.from_numpy(np.flatnonzero(val & usable))
+    log(f"crops: {len(data['label'])} from {len(files)} files; train {len(train_idx)} "
+        f"(positive {int((data['label'][~val] == 1).sum())}), val {len(val_idx)}")
+    if len(val_idx) == 0:
+        log("no validation crops: best.pt is the last epoch's")
+
+    def step(idx: torch.Tensor, g: torch.Generator | None) -> tuple[torch.Tensor, dict]:
+        feats = t["feats"][idx].float()
+        if g is not None:
+            feats = _dropout(feats, g, rcfg.keep_min)
+        out = head(feats, t["count"][idx])
+        lt = roi_loss(out, t["boxes"][idx], t["gt"][idx], t["label"][idx].long(),
+                      rcfg.w_center, rcfg.w_heading)
+        return out, {**lt.terms, "_total": lt.total}
+
+    def validate() -> dict[str, float]:
+        head.eval()
+        sums: dict[str, float] = {}
+        correct = n = 0
+        with torch.no_grad():
+            for i in range(0, len(val_idx), 1024):
+                idx = val_idx[i:i + 1024]
+                out, terms = step(idx, None)
+                for k, v in terms.items():
+                    if k != "_total":
+                        sums[k] = sums.get(k, 0.0) + v * len(idx)
+                pred = out[:, 0] > 0
+                correct += int((pred == (t["label"][idx] == 1)).sum())
+                n += len(idx)
+        head.train()
+        return {**{k: v / max(n, 1) for k, v in sums.items()}, "acc": correct / max(n, 1)}
+
+    opt = torch.optim.Adam(head.parameters(), lr=rcfg.lr)
+    g = torch.Generator().manual_seed(rcfg.seed)
+    budget = rcfg.time_budget_min * 60
+    t0, it, best = time.monotonic(), 0, math.inf
+    metrics = (out_dir / "metrics.jsonl").open("a")
+    head.train()
+    for epoch in range(rcfg.max_epochs):
+        for idx in _batches(len(train_idx), rcfg.batch_size, g):
+            frac = (time.monotonic() - t0) / budget
+            if frac >= 1:
+                break
+            lr = rcfg.lr * 0.1 ** sum(frac >= s for s in rcfg.lr_steps)
+            for pg in opt.param_groups:
+                pg["lr"] = lr
+            _, terms = step(train_idx[idx], g)
+            opt.zero_grad()
+            terms.pop("_total").backward()
+            opt.step()
+            it += 1
+            if it % 50 == 0:
+                metrics.write(json.dumps({"it": it, "epoch": epoch, "lr": lr, **terms}) + "\n")
+                metrics.flush()
+        v = validate()
+        metrics.write(json.dumps({"it": it, "epoch": epoch, "val": v}) + "\n")
+        metrics.flush()
+        log(f"epoch {epoch} it {it} {time.monotonic() - t0:.0f}s val " +
+            " ".join(f"{k} {x:.4f}" for k, x in v.items()))
+        ckpt = _checkpoint(base, model, {"epoch": epoch, "iteration": it, "val": v,
+                                         "crops": [str(f) for f in files],
+                                         "roi_train_config": asdict(rcfg)})
+        save_atomic(ckpt, out_dir / "last.pt")
+        if len(val_idx) == 0 or v["loss"] < best:
+            best = v.get("loss", math.inf)
+            save_atomic(ckpt, out_dir / "best.pt")
+        if time.monotonic() - t0 >= budget:
+            break
+    metrics.close()
+    return out_dir / "best.pt"
+
+
+def _checkpoint(base: dict[str, Any], model: VoteNet, roi_meta: dict[str, Any]
+                ) -> dict[str, Any]:
+    """The first stage's checkpoint (inference part) with the whole network and roi meta."""
+    ckpt = {k: v for k, v in base.items() if k not in ("optimizer", "scheduler", "rng")}
+    ckpt["config"] = model.cfg.to_dict()
+    ckpt["model"] = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    ckpt["meta"] = {**base.get("meta", {}), "roi": roi_meta,
+                    "roi_saved_at": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    return ckpt

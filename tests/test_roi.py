@@ -1,0 +1,557 @@
+"""The second stage: crops against a brute-force reference, its targets, loss, config, training."""
+
+# ruff: noqa: E402
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+# Before torch's first import, as in test_votenet.py: passive OpenMP waiting on 2 cores.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np
+import pytest
+import torch
+
+from robocal.model.checkpoint import load_checkpoint, read_checkpoint
+from robocal.model.dataset import Dataset
+from robocal.model.detector import DEFAULT_WEIGHTS, Detector
+from robocal.model.roi_train import (
+    CropConfig,
+    RoiTrainConfig,
+    build_crops,
+    jittered_boxes,
+    label_boxes,
+    load_crops,
+    train_roi,
+)
+from robocal.model.votenet import (
+    ROI_IN,
+    RoiHead,
+    VoteNet,
+    VoteNetConfig,
+    get_config,
+    roi_apply,
+    roi_crop,
+    roi_loss,
+    roi_region,
+    roi_targets,
+)
+from tests.test_server_helpers import write_random_checkpoint
+from tests.test_votenet import make_dataset, synthetic_scene
+
+torch.set_num_threads(2)
+
+# Few points per crop, so that random clouds of a few hundred points give regions with more
+# and with fewer inside points than K.
+CROP_CFG = get_config("cpu", roi=True, roi_points=24)
+# A small head: the loss and gradient tests need its shape, not its capacity.
+SMALL_HEAD = get_config("cpu", roi=True, roi_points=32, roi_mlp=(16, 32), roi_fc=(32,))
+
+
+def _wrap(a: np.ndarray | float) -> np.ndarray:
+    return np.remainder(np.asarray(a) + np.pi, 2 * np.pi) - np.pi
+
+
+def _random_cloud_and_boxes(
+    seed: int, n: int = 300, m: int = 6
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Two clouds (2,n,3) in a 4 x 4 x 2 m room, their floors (2,) and boxes (2,m+1,7): m
+    random ones in the room plus one far outside it (no point inside)."""
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform([-2, -2, -1], [2, 2, 1], (2, n, 3))
+    floor = np.array([-1.0, -0.7])
+    boxes = np.concatenate(
+        [
+            rng.uniform(-1.5, 1.5, (2, m, 2)),
+            rng.uniform(-0.5, 0.5, (2, m, 1)),
+            rng.uniform(0.3, 1.5, (2, m, 3)),
+            rng.uniform(-np.pi, np.pi, (2, m, 1)),
+        ],
+        axis=-1,
+    )
+    far = np.array([[[20.0, 20.0, 0.0, 1.0, 0.6, 1.0, 0.4]]] * 2)
+    boxes = np.concatenate([boxes, far], axis=1)
+    return (
+        torch.tensor(xyz, dtype=torch.float32),
+        torch.tensor(floor, dtype=torch.float32),
+        torch.tensor(boxes, dtype=torch.float32),
+    )
+
+
+def _reference_inside(
+    xyz: np.ndarray, box: np.ndarray, cfg: VoteNetConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Brute force, one point at a time: the indices of the points inside the box's region and
+    their coordinates in it (each in [-1, 1])."""
+    centre, half = (t.double().numpy() for t in roi_region(torch.tensor(box).double(), cfg))
+    c, s = math.cos(-box[6]), math.sin(-box[6])
+    idx, local = [], []
+    for i, p in enumerate(xyz.astype(np.float64)):
+        d = p - box[:3]
+        q = np.array([c * d[0] - s * d[1], s * d[0] + c * d[1], d[2]])  # rotate by -yaw
+        q = (q - centre) / half
+        if np.all(np.abs(q) <= 1):
+            idx.append(i)
+            local.append(q)
+    return np.array(idx, int), np.array(local).reshape(-1, 3)
+
+
+# -----------------------------------------------------------------------------------------
+# roi_region, roi_crop
+
+
+def test_roi_region_grows_the_box_by_the_margins() -> None:
+    cfg = CROP_CFG
+    centre, half = roi_region(torch.tensor([1.0, 2.0, 0.5, 1.2, 0.6, 1.0, 0.7]), cfg)
+    m_xy, below, top = cfg.roi_margin_xy, cfg.roi_margin_below, cfg.roi_margin_top
+    torch.testing.assert_close(centre, torch.tensor([0.0, 0.0, (top - below) / 2]))
+    torch.testing.assert_close(
+        half, torch.tensor([0.6 + m_xy, 0.3 + m_xy, 0.5 + (top + below) / 2])
+    )
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_roi_crop_matches_a_brute_force_reference(seed: int) -> None:
+    cfg = CROP_CFG
+    K = cfg.roi_points
+    xyz, floor, boxes = _random_cloud_and_boxes(seed)
+    feats, count = roi_crop(xyz, floor, boxes, cfg, torch.Generator().manual_seed(seed))
+    B, M = boxes.shape[:2]
+    assert feats.shape == (B, M, ROI_IN, K) and count.shape == (B, M)
+    seen = {"more": 0, "fewer": 0, "none": 0}
+    for b in range(B):
+        pts = xyz[b].double().numpy()
+        height = (pts[:, 2] - float(floor[b])) / 2.0
+        for m in range(M):
+            ref_idx, ref_local = _reference_inside(pts, boxes[b, m].double().numpy(), cfg)
+            n_in = int(count[b, m])
+            assert n_in == len(ref_idx), (b, m)
+            f = feats[b, m].double().numpy().T  # (K, ROI_IN)
+            if n_in == 0:
+                seen["none"] += 1
+                assert np.all(f == 0)
+                continue
+            assert np.all(np.abs(f[:, :3]) <= 1 + 1e-6)
+            # Each slot is one real inside point: its region coordinates and its height.
+            ref = np.column_stack([ref_local, height[ref_idx]])
+            dist = np.abs(f[:, None, :] - ref[None]).max(-1)  # (K, n_in)
+            match = dist.argmin(1)
+            assert np.all(dist[np.arange(K), match] < 1e-5), (b, m)
+            if n_in >= K:
+                seen["more"] += 1
+                assert len(set(match.tolist())) == K  # drawn without repeats
+            else:
+                seen["fewer"] += 1
+                assert set(match.tolist()) == set(range(n_in))  # every inside point, ...
+                np.testing.assert_array_equal(f, f[np.arange(K) % n_in])  # ... then repeats
+    # The random boxes exercise every case.
+    assert all(v > 0 for v in seen.values()), seen
+
+
+def test_roi_crop_yaw_convention_forward_is_positive_x() -> None:
+    """A point 0.5 m ahead along the box's heading lies at local +x, on the box's axis."""
+    cfg = CROP_CFG
+    for yaw in (0.0, 0.9, 2.5, -2.0):
+        box = torch.tensor([[[1.0, -2.0, 0.6, 1.3, 0.7, 1.2, yaw]]])
+        p = box[0, 0, :3] + torch.tensor([0.5 * math.cos(yaw), 0.5 * math.sin(yaw), 0.0])
+        feats, count = roi_crop(p[None, None], torch.zeros(1), box, cfg)
+        _, half = roi_region(box, cfg)
+        assert int(count) == 1
+        x, y = float(feats[0, 0, 0, 0]), float(feats[0, 0, 1, 0])
+        assert x == pytest.approx(0.5 / float(half[0, 0, 0]), abs=1e-5) and x > 0
+        assert y == pytest.approx(0.0, abs=1e-5)
+
+
+def test_roi_crop_draws_follow_the_generator() -> None:
+    cfg = CROP_CFG
+    xyz, floor, boxes = _random_cloud_and_boxes(0)
+
+    def crop(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return roi_crop(xyz, floor, boxes, cfg, torch.Generator().manual_seed(seed))
+
+    (a, count), (b, _) = crop(3), crop(3)
+    assert torch.equal(a, b)  # a seeded generator: one answer per cloud
+    c, _ = crop(4)
+    many = count > cfg.roi_points
+    assert many.any()
+    # Where more points are inside than drawn, another seed draws another subset.
+    assert not torch.equal(a[many], c[many])
+    # Where all are taken, the draw order changes but the set of points does not.
+    few = (count > 0) & ~many
+    for i, j in zip(*torch.nonzero(few, as_tuple=True), strict=True):
+        sa = {tuple(p) for p in a[i, j].T.tolist()}
+        sc = {tuple(p) for p in c[i, j].T.tolist()}
+        assert sa == sc
+
+
+# -----------------------------------------------------------------------------------------
+# roi_targets, roi_apply, roi_loss
+
+
+def _boxes_and_truths(seed: int, r: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+    """r proposals and their true boxes: moved, resized, turned, a quarter of them nearly
+    (or exactly) turned around."""
+    rng = np.random.default_rng(seed)
+    boxes = np.column_stack(
+        [rng.uniform(-3, 3, (r, 3)), rng.uniform(0.5, 1.5, (r, 3)), rng.uniform(-np.pi, np.pi, r)]
+    )
+    gt = boxes.copy()
+    gt[:, :3] += rng.normal(0, 0.3, (r, 3))
+    gt[:, 3:6] *= rng.uniform(0.8, 1.2, (r, 3))
+    dyaw = rng.normal(0, 0.3, r)
+    flip = np.arange(r) % 4 == 0
+    dyaw[flip] = np.pi + rng.uniform(-1e-3, 1e-3, flip.sum())
+    dyaw[0] = np.pi
+    dyaw[4] = -np.pi
+    gt[:, 6] = _wrap(gt[:, 6] + dyaw)
+    return torch.tensor(boxes, dtype=torch.float64), torch.tensor(gt, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_roi_apply_inverts_roi_targets(seed: int) -> None:
+    boxes, gt = _boxes_and_truths(seed)
+    offset, heading = roi_targets(boxes, gt)
+    logit = torch.randn(len(boxes), 1, dtype=torch.float64)  # anything: apply ignores it
+    for scale in (1.0, 3.0):  # the heading vector need not be a unit vector
+        out = torch.cat([logit, offset, scale * heading], dim=1)
+        refined = roi_apply(boxes, out)
+        torch.testing.assert_close(refined[:, :3], gt[:, :3])
+        torch.testing.assert_close(refined[:, 3:6], boxes[:, 3:6])  # the proposal's size
+        err = _wrap((refined[:, 6] - gt[:, 6]).numpy())
+        assert np.abs(err).max() < 1e-6
+        assert torch.all((refined[:, 6] >= -math.pi) & (refined[:, 6] <= math.pi))
+
+
+def test_roi_targets_are_in_the_proposal_frame() -> None:
+    """A true centre 1 m ahead of a proposal is offset (1, 0, 0) whatever the yaw; the same
+    yaw is no correction (1, 0), the opposite one (-1, 0)."""
+    for yaw in (0.3, 2.0, -2.8):
+        box = torch.tensor([[1.0, 1.0, 0.5, 1.3, 0.7, 1.2, yaw]])
+        gt = box.clone()
+        gt[0, :2] += torch.tensor([math.cos(yaw), math.sin(yaw)])
+        offset, heading = roi_targets(box, gt)
+        torch.testing.assert_close(offset, torch.tensor([[1.0, 0.0, 0.0]]))
+        torch.testing.assert_close(heading, torch.tensor([[1.0, 0.0]]))
+        gt[0, 6] = yaw + math.pi
+        torch.testing.assert_close(roi_targets(box, gt)[1], torch.tensor([[-1.0, 0.0]]))
+
+
+def _head_inputs(r: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    feats = torch.rand(r, ROI_IN, SMALL_HEAD.roi_points, generator=g) * 2 - 1
+    return feats, torch.randint(0, 2000, (r,), generator=g)
+
+
+def test_roi_loss_terms_and_gradients() -> None:
+    torch.manual_seed(0)
+    head = RoiHead(SMALL_HEAD).train()
+    boxes, gt = (t.float() for t in _boxes_and_truths(2, 16))
+    label = torch.tensor([1, 0, -1, 1] * 4)
+    out = head(*_head_inputs(16))
+    assert out.shape == (16, 6)
+    lt = roi_loss(out, boxes, gt, label)
+    assert torch.isfinite(lt.total) and all(math.isfinite(v) for v in lt.terms.values())
+    assert lt.terms["pos_frac"] == pytest.approx(0.5)
+    lt.total.backward()
+    grads = [p.grad for p in head.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert all(g.abs().sum() > 0 for g in grads)  # every layer learns from the loss
+
+
+def test_roi_loss_is_zero_on_the_targets_and_ignores_label_minus_one() -> None:
+    boxes, gt = (t.float() for t in _boxes_and_truths(3, 12))
+    label = torch.tensor([1, 1, 0, -1, 1, -1, 0, 1, -1, 0, 1, 1])
+    offset, heading = roi_targets(boxes, gt)
+    logit = torch.randn(12, 1, generator=torch.Generator().manual_seed(0))
+    out = torch.cat([logit, offset, heading], dim=1)
+    lt = roi_loss(out, boxes, gt, label)
+    assert lt.terms["center"] < 1e-6 and lt.terms["heading"] < 1e-6
+
+    # Rows labelled -1 change nothing: not the classification term, whatever their logit
+    # and box; not the regression terms, however wrong.
+    wild = out.clone()
+    ign = label == -1
+    wild[ign] = torch.tensor([50.0, 9.0, -9.0, 9.0, -1.0, 0.0])
+    wild_gt = gt.clone()
+    wild_gt[ign, :3] += 100.0
+    keep = ~ign
+    a = roi_loss(wild, boxes, wild_gt, label)
+    b = roi_loss(out[keep], boxes[keep], gt[keep], label[keep])
+    for k in ("cls", "center", "heading"):
+        assert a.terms[k] == pytest.approx(b.terms[k], rel=1e-5, abs=1e-7), k
+    # Without positives the regression terms vanish and the total stays finite.
+    neg = roi_loss(out, boxes, gt, torch.zeros(12, dtype=torch.long))
+    assert neg.terms["center"] == 0 and neg.terms["heading"] == 0
+    assert math.isfinite(neg.terms["loss"]) and neg.terms["cls"] > 0
+
+
+# -----------------------------------------------------------------------------------------
+# The network and its config
+
+
+def test_second_stage_is_optional_and_old_weights_load_strictly() -> None:
+    assert isinstance(VoteNet(get_config("cpu", roi=True)).roi, RoiHead)
+    plain = VoteNet(get_config("cpu"))
+    assert plain.roi is None
+    assert not any(k.startswith("roi.") for k in plain.state_dict())
+    # load_checkpoint loads strictly: the shipped weights (no roi in their config) still do.
+    for path in (DEFAULT_WEIGHTS, DEFAULT_WEIGHTS.with_name("husky_iiwa-v1.pt")):
+        model, ckpt = load_checkpoint(path)
+        assert model.roi is None and not model.cfg.roi, path
+        assert not any(k.startswith("roi.") for k in ckpt["model"]), path
+
+
+def test_config_round_trips_the_roi_fields() -> None:
+    cfg = get_config(
+        "cpu",
+        roi=True,
+        roi_proposals=5,
+        roi_points=128,
+        roi_margin_xy=0.25,
+        roi_margin_below=0.1,
+        roi_margin_top=0.9,
+        roi_mlp=(32, 64),
+        roi_fc=(64,),
+        roi_score="product",
+    )
+    assert VoteNetConfig.from_dict(cfg.to_dict()) == cfg
+    assert VoteNetConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg  # lists
+    # A config written before the second stage existed has none.
+    old = {k: v for k, v in get_config("cpu").to_dict().items() if not k.startswith("roi")}
+    assert not VoteNetConfig.from_dict(old).roi
+    with pytest.raises(ValueError, match="roi_score"):
+        get_config("cpu", roi=True, roi_score="max")
+
+
+def _refine_inputs(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A synthetic scene (1,N,3), its floor, 5 boxes around its points, their scores."""
+    rng = np.random.default_rng(seed)
+    pts, box = synthetic_scene(rng, True, 1500)
+    xyz = torch.from_numpy(pts)[None]
+    boxes = np.repeat(box[None], 5, axis=0)
+    boxes[:, :2] += rng.normal(0, 0.5, (5, 2))
+    boxes[:, 6] = rng.uniform(-np.pi, np.pi, 5)
+    floor = torch.quantile(xyz[..., 2], 0.0099, dim=1)
+    return (
+        xyz,
+        floor,
+        torch.tensor(boxes, dtype=torch.float32),
+        torch.tensor(rng.uniform(0.1, 1.0, 5), dtype=torch.float32),
+    )
+
+
+def test_refine_shapes_scores_and_product() -> None:
+    torch.manual_seed(0)
+    model = VoteNet(SMALL_HEAD).eval()
+    xyz, floor, boxes, scores = _refine_inputs()
+    gen = torch.Generator().manual_seed(0)
+    refined, p = model.refine(xyz, floor, boxes, scores, gen)
+    assert refined.shape == (5, 7) and p.shape == (5,)
+    assert torch.all((p >= 0) & (p <= 1))
+    torch.testing.assert_close(refined[:, 3:6], boxes[:, 3:6])  # the size is the proposal's
+
+    # "product": the same head's probability times the first stage's score.
+    prod = VoteNet(replace(SMALL_HEAD, roi_score="product")).eval()
+    prod.load_state_dict(model.state_dict())
+    refined2, p2 = prod.refine(xyz, floor, boxes, scores, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(refined2, refined)
+    torch.testing.assert_close(p2, p * scores)
+
+    with pytest.raises(RuntimeError, match="second stage"):
+        VoteNet(get_config("cpu")).refine(xyz, floor, boxes, scores)
+
+
+def test_refine_equals_the_head_on_whole_cloud_crops() -> None:
+    """The points refine leaves out (beyond every box's reach) change nothing: on a cloud that
+    lies wholly inside the boxes' regions it is roi_crop + RoiHead + roi_apply on all of it."""
+    torch.manual_seed(1)
+    model = VoteNet(SMALL_HEAD).eval()
+    rng = np.random.default_rng(1)
+    boxes = torch.tensor(
+        [[0.0, 0.0, 0.0, 1.3, 0.7, 1.2, 0.4], [0.3, -0.2, 0.1, 1.0, 0.6, 1.0, -2.0]],
+        dtype=torch.float32,
+    )
+    xyz = torch.tensor(rng.uniform(-0.5, 0.5, (1, 400, 3)), dtype=torch.float32)
+    floor, scores = torch.tensor([-0.6]), torch.tensor([0.9, 0.4])
+    got = model.refine(xyz, floor, boxes, scores, torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        feats, count = roi_crop(
+            xyz, floor, boxes[None], SMALL_HEAD, torch.Generator().manual_seed(5)
+        )
+        out = model.roi(feats[0], count[0])
+    torch.testing.assert_close(got[0], roi_apply(boxes, out))
+    torch.testing.assert_close(got[1], torch.sigmoid(out[:, 0]))
+
+
+def test_refine_with_every_box_far_from_the_cloud() -> None:
+    torch.manual_seed(0)
+    model = VoteNet(SMALL_HEAD).eval()
+    xyz, floor, boxes, scores = _refine_inputs()
+    boxes[:, :2] += 50.0  # no point within reach of any box
+    refined, p = model.refine(xyz, floor, boxes, scores, torch.Generator().manual_seed(0))
+    assert refined.shape == (5, 7) and torch.all((p >= 0) & (p <= 1))
+
+
+# -----------------------------------------------------------------------------------------
+# Crops from a first stage, training the head, detecting with it
+
+CCFG = CropConfig()
+ROBOT_FREE = 3  # make_dataset(no_robot_every=4): frame 3 has no robot
+
+
+@dataclass
+class RoiRun:
+    data: Path
+    first: Path  # the first stage: a random tiny network, score_threshold 0
+    crops: list[Path]
+    out: Path  # train_roi's folder
+    best: Path
+
+
+@pytest.fixture(scope="module")
+def roi_run(tmp_path_factory: pytest.TempPathFactory) -> RoiRun:
+    root = tmp_path_factory.mktemp("roi")
+    ds = make_dataset(root / "data", 5, seed=3)
+    first = write_random_checkpoint(root / "first.pt")
+    crops = build_crops([ds.root], first, root / "crops", ccfg=CCFG)
+    best = train_roi(
+        [root / "crops"],
+        first,
+        root / "run",
+        RoiTrainConfig(time_budget_min=0.05, max_epochs=1, batch_size=16),
+        log=lambda _: None,
+    )
+    return RoiRun(ds.root, first, crops, root / "run", best)
+
+
+def test_build_crops_labels_and_keeps_an_existing_file(roi_run: RoiRun) -> None:
+    assert len(roi_run.crops) == 1 and roi_run.crops[0].exists()
+    c = load_crops(roi_run.crops)
+    R = len(c["label"])
+    cfg = Detector.load(roi_run.first, device="cpu").cfg
+    assert c["feats"].shape == (R, ROI_IN, cfg.roi_points) and c["count"].shape == (R,)
+    assert set(np.unique(c["frame"])) == set(range(5))  # every frame gave crops
+    d = np.linalg.norm(c["boxes"][:, :3] - c["gt"][:, :3], axis=1)
+    pos = c["label"] == 1
+    assert pos.any() and np.all(d[pos] < CCFG.pos_dist)
+    free = c["frame"] == ROBOT_FREE
+    assert np.all(c["label"][free] == 0) and np.all(c["gt"][free] == 0)
+    robot = ~free
+    want = np.where(d < CCFG.pos_dist, 1, np.where(d > CCFG.neg_dist, 0, -1))
+    np.testing.assert_array_equal(c["label"][robot], want[robot])
+    # Jittered true boxes (score1 -1): jitter_boxes per robot frame, none without a robot.
+    for f in range(5):
+        n_jit = int((c["score1"][c["frame"] == f] == -1).sum())
+        assert n_jit == (0 if f == ROBOT_FREE else CCFG.jitter_boxes), f
+    # Proposals: at most roi_proposals per frame, with first-stage scores.
+    props = c["score1"] >= 0
+    assert np.all(np.bincount(c["frame"][props], minlength=5) <= cfg.roi_proposals)
+    assert np.all(c["score1"][props] <= 1)
+
+    mtime = roi_run.crops[0].stat().st_mtime_ns
+    again = build_crops([roi_run.data], roi_run.first, roi_run.crops[0].parent, ccfg=CCFG)
+    assert again == roi_run.crops and roi_run.crops[0].stat().st_mtime_ns == mtime
+
+
+def test_train_roi_writes_loadable_checkpoints_with_a_frozen_first_stage(roi_run: RoiRun) -> None:
+    assert roi_run.best == roi_run.out / "best.pt"
+    base = read_checkpoint(roi_run.first)
+    for name in ("best.pt", "last.pt"):
+        ckpt = read_checkpoint(roi_run.out / name)
+        assert ckpt["config"]["roi"] is True
+        model, _ = load_checkpoint(roi_run.out / name)  # strict
+        assert isinstance(model.roi, RoiHead)
+        assert ckpt["meta"]["roi"]["epoch"] == 0
+        # Only the head trained: every first-stage tensor is the base checkpoint's.
+        assert set(ckpt["model"]) - set(base["model"]) == {
+            k for k in ckpt["model"] if k.startswith("roi.")
+        }
+        for k, v in base["model"].items():
+            assert torch.equal(ckpt["model"][k], v), k
+    assert (roi_run.out / "metrics.jsonl").exists()
+
+
+def test_detect_with_a_second_stage_is_deterministic_and_prunes(roi_run: RoiRun) -> None:
+    det = Detector.load(roi_run.best, device="cpu")
+    assert det.model.roi is not None
+    cloud = Dataset(roi_run.data).sample(0).points
+    a, b = det.detect(cloud), det.detect(cloud.copy())
+    assert [d.score for d in a] == [d.score for d in b]
+    assert all(np.array_equal(x.box, y.box) for x, y in zip(a, b, strict=True))
+    ((first, _),) = det.first_stage([cloud])
+    assert len(first) > 0  # score_threshold 0: the random first stage always proposes
+    assert len(a) <= min(len(first), det.cfg.roi_proposals)
+    scores = [d.score for d in a]
+    assert scores == sorted(scores, reverse=True) and all(0 <= s <= 1 for s in scores)
+
+
+def test_train_roi_without_validation_crops(roi_run: RoiRun, tmp_path: Path) -> None:
+    # The same crops with frame indices 1..5: none is a multiple of val_every_frames.
+    c = dict(np.load(roi_run.crops[0]))
+    c["frame"] = c["frame"] + 1
+    (tmp_path / "crops").mkdir()
+    np.savez(tmp_path / "crops" / "shifted.npz", **c)
+    best = _train_quickly(tmp_path / "crops", roi_run.first, tmp_path / "run")
+    assert (tmp_path / "run" / "last.pt").exists() and best.parent == tmp_path / "run"
+
+
+def _train_quickly(crops: Path, first: Path, out: Path) -> Path:
+    rcfg = RoiTrainConfig(time_budget_min=0.05, max_epochs=1, batch_size=16)
+    return train_roi([crops], first, out, rcfg, log=lambda _: None)
+
+
+def test_train_roi_ignores_build_crops_temporary_files(roi_run: RoiRun, tmp_path: Path) -> None:
+    crops = tmp_path / "crops"
+    crops.mkdir()
+    real = crops / roi_run.crops[0].name
+    shutil.copy(roi_run.crops[0], real)
+    # What an interrupted build_crops leaves: the start of its temporary file.
+    (crops / f".{real.name}.tmp.npz").write_bytes(real.read_bytes()[:200])
+    _train_quickly(crops, roi_run.first, tmp_path / "run")
+    meta = read_checkpoint(tmp_path / "run" / "last.pt")["meta"]["roi"]
+    assert meta["crops"] == [str(real)]
+
+
+# -----------------------------------------------------------------------------------------
+# label_boxes, jittered_boxes
+
+
+def test_label_boxes_near_between_far_and_no_robot() -> None:
+    gt = np.array([[0.0, 0.0, 0.6, 1.3, 0.7, 1.2, 0.0], [5.0, 0.0, 0.6, 1.3, 0.7, 1.2, 1.0]])
+    boxes = np.zeros((5, 7))
+    boxes[:, :3] = [
+        [0.1, 0.0, 0.6],
+        [0.0, 0.45, 0.6],
+        [2.5, 0.0, 0.6],
+        [5.0, 0.2, 0.6],
+        [4.0, 0.0, 0.6],
+    ]
+    label, near = label_boxes(boxes, gt, CCFG)
+    assert label.dtype == np.int8
+    np.testing.assert_array_equal(label, [1, -1, 0, 1, 0])
+    assert near.dtype == np.float32
+    np.testing.assert_allclose(near, gt[[0, 0, 0, 1, 1]], rtol=1e-6)  # the nearest true box
+    label, near = label_boxes(boxes, np.zeros((0, 7)), CCFG)
+    assert np.all(label == 0) and near.shape == (5, 7) and np.all(near == 0)
+
+
+def test_jittered_boxes_counts_wrapping_and_flips() -> None:
+    gt = np.array([[0.0, 1.0, 0.6, 1.3, 0.7, 1.2, 3.1], [2.0, 1.0, 0.6, 1.3, 0.7, 1.2, -3.1]])
+    rng = np.random.default_rng(0)
+    b = jittered_boxes(gt, 50, rng, CCFG)
+    assert b.shape == (100, 7)
+    assert np.all((b[:, 6] >= -np.pi) & (b[:, 6] < np.pi))
+    np.testing.assert_array_equal(b[:, 3:6], np.repeat(gt[:, 3:6], 50, axis=0))  # size kept
+    np.testing.assert_array_equal(b[:50, :2].mean(0).round(0), gt[0, :2])  # near its own box
+    assert jittered_boxes(gt, 0, rng, CCFG).shape == (0, 7)
+    assert jittered_boxes(np.zeros((0, 7)), 3, rng, CCFG).shape == (0, 7)
+    # No jitter: the copies are the truth; every one flipped: turned by exactly pi.
+    still = replace(CCFG, jitter_xy=0, jitter_z=0, jitter_yaw_deg=0, flip_prob=0)
+    np.testing.assert_allclose(jittered_boxes(gt, 2, rng, still), np.repeat(gt, 2, axis=0))
+    flipped = jittered_boxes(gt, 2, rng, replace(still, flip_prob=1.0))
+    np.testing.assert_allclose(_wrap(flipped[:, 6] - np.repeat(gt[:, 6], 2) - np.pi), 0, atol=1e-12)
