@@ -80,6 +80,8 @@ def taken_port() -> Iterator[int]:
     (["synth", "--out", "x", "--distractors", "3", "1"], ["min <= max"]),
     (["train", "--bogus"], ["--bogus"]),
     (["demo", "--checkpoint", "missing.pt"], ["missing.pt"]),
+    (["crops", "missing", "--out", "OUT"], ["missing", "no such directory"]),
+    (["train-roi", "missing", "--out", "OUT"], ["crops missing"]),
 ])
 def test_a_mistake_is_one_line_and_exit_2(args: list[str], words: list[str],
                                            tmp_path: Path) -> None:
@@ -96,6 +98,16 @@ def test_bad_checkpoints_are_one_line(fake_dataset: Path, corrupt_checkpoint: Pa
     assert_usage_error(robocal("export", str(corrupt_checkpoint), str(tmp_path / "w.pt")),
                        "corrupt.pt")
     assert not (tmp_path / "w.pt").exists()
+
+
+def test_crops_and_train_roi_refuse_before_working(fake_dataset: Path, tmp_path: Path) -> None:
+    d = str(fake_dataset)
+    assert_usage_error(robocal("crops", d, d, "--passes", "1", "--passes", "2", "--passes",
+                               "3", "--out", str(tmp_path / "c")), "--passes")
+    assert not (tmp_path / "c").exists()
+    (tmp_path / "empty").mkdir()  # a crops folder with no crops in it
+    assert_usage_error(robocal("train-roi", str(tmp_path / "empty"), "--out",
+                               str(tmp_path / "run")), "no crops")
 
 
 def test_a_taken_port_is_one_line_before_anything_loads(taken_port: int,
@@ -121,7 +133,7 @@ def test_help_lists_every_command_and_the_exit_codes() -> None:
     res = robocal("--help")
     assert res.returncode == 0, res.stderr
     commands = [c.name or c.callback.__name__ for c in app.registered_commands]
-    assert len(commands) == 13  # ... relay, composite
+    assert len(commands) == 15  # ... relay, composite, crops, train-roi
     for name in commands:
         assert f"  {name} " in res.stdout, name
     assert "Exit codes" in res.stdout and "130" in res.stdout
