@@ -3,11 +3,13 @@
     python benchmarks/bench_detector.py                      # random-init `cpu` model
     python benchmarks/bench_detector.py --config paper
     python benchmarks/bench_detector.py --checkpoint model/weights/husky_iiwa.pt
+    python benchmarks/bench_detector.py --checkpoint A.pt --checkpoint B.pt   # interleaved
 
 The timing covers what a server does per frame: depth -> camera points (LUT), the upright
 transform, then Detector.detect (subsampling, the network, decoding, NMS). Weights do not
 change the network's cost, only NMS's (how many proposals pass the threshold): a random model
-is run with a zero threshold, the worst case for NMS.
+is run with a zero threshold, the worst case for NMS (``--worst-case`` runs a checkpoint so:
+with a second stage, it then judges its full ``roi_proposals`` boxes every frame).
 """
 
 # ruff: noqa: E402
@@ -51,55 +53,73 @@ def synthetic_frame(sensor: Sensor) -> tuple[np.ndarray, np.ndarray]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", default=None, help="a trained checkpoint (default: random)")
+    ap.add_argument("--checkpoint", action="append", default=[],
+                    help="a trained checkpoint (default: random); repeat it to compare "
+                         "several, run by run interleaved (the machine's noise hits all alike)")
     ap.add_argument("--config", default="cpu", choices=["cpu", "paper"])
     ap.add_argument("--runs", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--worst-case", action="store_true",
+                    help="checkpoints run with a zero score threshold: NMS over every "
+                         "proposal, and a second stage (if any) on its full roi_proposals")
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
-    if args.checkpoint:
-        det = Detector.load(args.checkpoint, device=args.device)
-    else:
+    dets: list[tuple[str, Detector]] = []
+    for ck in args.checkpoint:
+        det = Detector.load(ck, device=args.device)
+        if args.worst_case:
+            det.model.cfg = replace(det.cfg, score_threshold=0.0)
+        dets.append((ck, det))
+    if not dets:
         torch.manual_seed(0)
         cfg = replace(get_config(args.config), score_threshold=0.0)
-        det = Detector(VoteNet(cfg), load_profile("husky_iiwa"), device=args.device)
+        dets.append(("(random init)", Detector(VoteNet(cfg), load_profile("husky_iiwa"),
+                                               device=args.device)))
     sensor = Sensor.from_preset("hl2_longthrow")
     depth, T_wc = synthetic_frame(sensor)
 
-    def run_once() -> tuple[float, float, int, int]:
+    def run_once(det: Detector) -> tuple[float, float, int, int]:
         t0 = time.perf_counter()
         pts = sensor.points(depth)  # (N,3) camera frame
         T_wu = T_world_upright(T_wc, WORLD_UP)
         pts_u = transform_points(inv_T(T_wu) @ T_wc, pts)
         t1 = time.perf_counter()
-        dets = det.detect(pts_u)
+        dets_ = det.detect(pts_u)
         if det.device.type == "cuda":
             torch.cuda.synchronize()
         t2 = time.perf_counter()
-        return t1 - t0, t2 - t0, len(pts_u), len(dets)
+        return t1 - t0, t2 - t0, len(pts_u), len(dets_)
 
     for _ in range(args.warmup):  # numba JIT / cache load, allocator warm-up
-        run_once()
-    pre, total = [], []
+        for _, det in dets:
+            run_once(det)
+    pre: dict[str, list[float]] = {name: [] for name, _ in dets}
+    total: dict[str, list[float]] = {name: [] for name, _ in dets}
+    shape: dict[str, tuple[int, int]] = {}
     for _ in range(args.runs):
-        a, b, n_pts, n_det = run_once()
-        pre.append(a)
-        total.append(b)
-    ms = np.array(total) * 1000
-    cfg = det.cfg
-    print(f"config {cfg.name}  checkpoint {args.checkpoint or '(random init)'}  "
-          f"device {det.device}")
-    print(f"frame {sensor.width}x{sensor.height}: {n_pts} points -> "
-          f"{cfg.infer_points or n_pts} network points, {cfg.num_proposals} proposals, "
-          f"{n_det} detections after NMS")
+        for name, det in dets:
+            a, b, n_pts, n_det = run_once(det)
+            pre[name].append(a)
+            total[name].append(b)
+            shape[name] = (n_pts, n_det)
     print(f"torch threads {torch.get_num_threads()}  numba threads {numba_threads()}  "
-          f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY')}  load {os.getloadavg()[0]:.2f}")
-    print(f"preprocess (depth -> upright points) p50 {np.median(pre) * 1000:.1f} ms")
-    print(f"total over {args.runs} runs: p50 {np.percentile(ms, 50):.1f} ms  "
-          f"p90 {np.percentile(ms, 90):.1f} ms  min {ms.min():.1f} ms")
+          f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY')}  load {os.getloadavg()[0]:.2f}"
+          f"{'  worst case (score threshold 0)' if args.worst_case else ''}")
+    for name, det in dets:
+        cfg = det.cfg
+        n_pts, n_det = shape[name]
+        ms = np.array(total[name]) * 1000
+        second = f", second stage on {cfg.roi_proposals}" if cfg.roi else ""
+        print(f"config {cfg.name}  checkpoint {name}  device {det.device}")
+        print(f"  frame {sensor.width}x{sensor.height}: {n_pts} points -> "
+              f"{cfg.infer_points or n_pts} network points, {cfg.num_proposals} proposals"
+              f"{second}, {n_det} detections after NMS")
+        print(f"  preprocess (depth -> upright points) p50 {np.median(pre[name]) * 1000:.1f} ms")
+        print(f"  total over {args.runs} runs: p50 {np.percentile(ms, 50):.1f} ms  "
+              f"p90 {np.percentile(ms, 90):.1f} ms  min {ms.min():.1f} ms")
 
 
 if __name__ == "__main__":

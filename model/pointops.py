@@ -33,6 +33,8 @@ __all__ = [
     "group_points",
     "interpolate_features",
     "numba_threads",
+    "region_select",
+    "region_select_naive",
     "three_interpolate",
     "three_nn",
     "three_nn_naive",
@@ -493,6 +495,36 @@ def _three_nn_kernel(
         )
 
 
+
+@njit(parallel=True, **_JIT)
+def _region_select_kernel(xyz: np.ndarray, frames: np.ndarray, order: np.ndarray,
+                          idx: np.ndarray, count: np.ndarray) -> None:
+    # xyz (B,N,3); frames (B,M,8): box centre x y z, cos yaw, sin yaw, region half extents;
+    # the region's centre offset is folded into the box centre by the caller (see
+    # region_select). One (b, m) per task: a scan in ``order``, the first K inside kept.
+    nb, nm, k = idx.shape
+    for t in prange(nb * nm):
+        b, m = t // nm, t % nm
+        cx, cy, cz = frames[b, m, 0], frames[b, m, 1], frames[b, m, 2]
+        c, s = frames[b, m, 3], frames[b, m, 4]
+        hx, hy, hz = frames[b, m, 5], frames[b, m, 6], frames[b, m, 7]
+        taken = 0
+        for j in range(order.shape[0]):
+            p = order[j]
+            dx = xyz[b, p, 0] - cx
+            dy = xyz[b, p, 1] - cy
+            lx = c * dx + s * dy
+            if abs(lx) > hx:
+                continue
+            ly = -s * dx + c * dy
+            if abs(ly) > hy or abs(xyz[b, p, 2] - cz) > hz:
+                continue
+            if taken < k:
+                idx[b, m, taken] = p
+            taken += 1
+        count[b, m] = taken
+
+
 # --------------------------------------------------------------------------------------------
 # argument handling
 # --------------------------------------------------------------------------------------------
@@ -789,3 +821,68 @@ def interpolate_features(
     recip = 1.0 / (dist2.to(known_feats.device).sqrt() + 1e-8)
     weight = (recip / recip.sum(dim=-1, keepdim=True)).to(known_feats.dtype)
     return three_interpolate(known_feats, idx.to(known_feats.device), weight)
+
+
+def _region_frames(boxes: torch.Tensor, offset: torch.Tensor, half: torch.Tensor
+                   ) -> torch.Tensor:
+    """(B,M,7) boxes, (B,M,3) region centre in the box frame, (B,M,3) half extents ->
+    (B,M,8) float32: the region's centre in the cloud's frame, cos yaw, sin yaw, half."""
+    c, s = torch.cos(boxes[..., 6]), torch.sin(boxes[..., 6])
+    centre = boxes[..., :3] + torch.stack([c * offset[..., 0] - s * offset[..., 1],
+                                           s * offset[..., 0] + c * offset[..., 1],
+                                           offset[..., 2]], dim=-1)
+    return torch.cat([centre, c[..., None], s[..., None], half], dim=-1).float()
+
+
+def region_select(xyz: torch.Tensor, boxes: torch.Tensor, offset: torch.Tensor,
+                  half: torch.Tensor, order: torch.Tensor, k: int
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first k points of each oriented region, scanning the cloud in a given order.
+
+    Args:
+        xyz: (B, N, 3) points.
+        boxes: (B, M, 7) boxes ``[cx, cy, cz, l, w, h, yaw]``; only centre and yaw are used.
+        offset: (B, M, 3) the region's centre in the box's frame (x along the yaw).
+        half: (B, M, 3) the region's half extents, in the box's frame.
+        order: (N,) int64, a permutation of the points: the scan order (a random one makes
+            the first k a uniform draw).
+        k: points to keep per region.
+
+    Returns:
+        idx (B, M, k) int64: the first count (at most k) slots hold the inside points' indices
+        in scan order, the rest are 0; count (B, M) int64: all points inside (|local| <= half
+        on every axis). CPU tensors run a numba scan, others ``region_select_naive``.
+    """
+    _check_points(xyz, "xyz", allow_empty=True)
+    if xyz.device.type != "cpu":
+        return region_select_naive(xyz, boxes, offset, half, order, k)
+    B, M = boxes.shape[:2]
+    idx = np.zeros((B, M, k), np.int64)
+    count = np.zeros((B, M), np.int64)
+    if xyz.shape[1] > 0 and M > 0:
+        frames = _region_frames(boxes, offset, half).detach().contiguous().numpy()
+        _region_select_kernel(_numpy_points(xyz, "xyz"), frames,
+                              order.detach().to(torch.int64).contiguous().numpy(), idx, count)
+    return torch.from_numpy(idx), torch.from_numpy(count)
+
+
+def region_select_naive(xyz: torch.Tensor, boxes: torch.Tensor, offset: torch.Tensor,
+                        half: torch.Tensor, order: torch.Tensor, k: int
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """region_select in batched torch (any device): every point against every region."""
+    B, N = xyz.shape[:2]
+    M = boxes.shape[1]
+    f = _region_frames(boxes, offset, half).to(xyz.device)
+    d = _points32(xyz)[:, None, :, :] - f[:, :, None, :3]  # (B,M,N,3)
+    c, s = f[..., 3:4], f[..., 4:5]
+    lx = c * d[..., 0] + s * d[..., 1]
+    ly = -s * d[..., 0] + c * d[..., 1]
+    inside = ((lx.abs() <= f[..., 5:6]) & (ly.abs() <= f[..., 6:7])
+              & (d[..., 2].abs() <= f[..., 7:8]))  # (B,M,N)
+    count = inside.sum(-1)
+    ins = inside[..., order]  # in scan order
+    rank = ins.cumsum(-1) - 1
+    slot = torch.where(ins & (rank < k), rank, torch.full_like(rank, k))  # k: not kept
+    idx = torch.zeros(B, M, k + 1, dtype=torch.long, device=xyz.device)
+    idx.scatter_(-1, slot, order.to(xyz.device).expand(B, M, N))
+    return idx[..., :k], count

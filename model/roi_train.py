@@ -154,8 +154,8 @@ def build_crops(data: Sequence[str | Path], checkpoint: str | Path | None, out_d
 
 @dataclass(frozen=True)
 class RoiTrainConfig:
-    batch_size: int = 256
-    lr: float = 1e-3
+    batch_size: int = 128
+    lr: float = 2e-3
     lr_steps: tuple[float, ...] = (0.7, 0.9)  # fractions of the budget: lr / 10
     time_budget_min: float = 30.0
     max_epochs: int = 100

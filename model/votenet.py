@@ -29,6 +29,7 @@ from robocal.model.pointops import (
     furthest_point_sample,
     gather_points,
     group_points,
+    region_select,
     three_interpolate,
     three_nn,
 )
@@ -97,6 +98,7 @@ class VoteNetConfig:
     roi_mlp: tuple[int, ...] = (32, 64, 128)
     roi_fc: tuple[int, ...] = (128, 64)
     roi_score: str = "roi"  # "roi": the second stage's probability; "product": times stage 1's
+    roi_iters: int = 1  # passes of the head, each on the crops of the last one's boxes
 
     def __post_init__(self) -> None:
         n = len(self.sa_npoint)
@@ -105,6 +107,8 @@ class VoteNetConfig:
             raise ValueError("VoteNetConfig needs 4 SA layers and 2 FP layers")
         if self.heading not in ("bins", "direct"):
             raise ValueError(f"heading must be 'bins' or 'direct', got {self.heading!r}")
+        if self.roi_iters < 1:
+            raise ValueError(f"roi_iters must be >= 1, got {self.roi_iters}")
         if self.roi_score not in ("roi", "product"):
             raise ValueError(f"roi_score must be 'roi' or 'product', got {self.roi_score!r}")
 
@@ -344,23 +348,21 @@ def roi_crop(xyz: torch.Tensor, floor: torch.Tensor, boxes: torch.Tensor, cfg: V
     if N == 0:  # no point near any box: nothing inside any region
         return (xyz.new_zeros(B, M, ROI_IN, K),
                 torch.zeros(B, M, dtype=torch.long, device=xyz.device))
-    d = xyz[:, None, :, :] - boxes[:, :, None, :3]  # (B,M,N,3)
+    centre, half = roi_region(boxes, cfg)  # (B,M,3) each, in the box's frame
+    # The draw: the first K inside points in a random order of the cloud, a uniform subset.
+    order = torch.randperm(N, generator=generator, device=xyz.device)
+    idx, count = region_select(xyz, boxes, centre, half, order, K)  # (B,M,K), (B,M)
+    # Fewer than K inside: slot j takes the (j mod count)-th drawn point (repeats).
+    rep = torch.arange(K, device=xyz.device)[None, None] % count.clamp(min=1)[..., None]
+    idx = idx.gather(-1, rep)  # (B,M,K)
+    p = xyz.gather(1, idx.reshape(B, M * K, 1).expand(-1, -1, 3)).view(B, M, K, 3)
+    d = p - boxes[:, :, None, :3]
     c = torch.cos(boxes[..., 6])[..., None]  # (B,M,1)
     s = torch.sin(boxes[..., 6])[..., None]
     local = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1],
-                         d[..., 2]], dim=-1)  # rotate by -yaw: (B,M,N,3)
-    centre, half = roi_region(boxes, cfg)  # (B,M,3) each
-    local = (local - centre[:, :, None]) / half[:, :, None]
-    inside = (local.abs() <= 1).all(-1)  # (B,M,N)
-    count = inside.sum(-1)  # (B,M)
-    key = torch.rand(inside.shape, generator=generator, device=xyz.device)
-    key = torch.where(inside, key, torch.full_like(key, -1.0))
-    _, idx = key.topk(min(K, N), dim=-1)  # (B,M,k): the drawn inside points first
-    # Fewer than K inside: slot j takes the (j mod count)-th drawn point (repeats).
-    slot = torch.arange(K, device=xyz.device)[None, None] % count.clamp(min=1)[..., None]
-    idx = idx.gather(-1, slot)  # (B,M,K)
-    pts = local.gather(2, idx[..., None].expand(-1, -1, -1, 3))  # (B,M,K,3)
-    height = (xyz[..., 2] - floor[:, None])[:, None, :].expand(-1, M, -1).gather(2, idx) / 2.0
+                         d[..., 2]], dim=-1)  # rotate by -yaw: (B,M,K,3)
+    pts = (local - centre[:, :, None]) / half[:, :, None]
+    height = (p[..., 2] - floor[:, None, None]) / 2.0
     feats = torch.cat([pts, height[..., None]], dim=-1)
     feats = torch.where((count > 0)[..., None, None], feats, torch.zeros_like(feats))
     return feats.transpose(2, 3).contiguous(), count
@@ -452,15 +454,15 @@ class VoteNet(nn.Module):
         proposals and (M,) their scores -> (M,7) refined boxes and (M,) scores."""
         if self.roi is None:
             raise RuntimeError("this network has no second stage (cfg.roi is False)")
-        # Only the points near some box are cropped (a disc around each that holds its
-        # region): the draw among a region's points is as uniform, at a fraction of the cost.
-        _, half = roi_region(boxes, self.cfg)
-        reach = half[:, :2].norm(dim=-1)  # (M,): the region is centred on the box in xy
-        near = ((xyz[0, :, None, :2] - boxes[None, :, :2]).norm(dim=-1) <= reach).any(-1)
-        feats, count = roi_crop(xyz[:, near], floor, boxes[None], self.cfg, generator)
-        out = self.roi(feats[0], count[0])
+        # Each further pass crops again around the corrected boxes (a cascade with one head:
+        # corrected boxes lie within the jitter the head was trained on); the score is the
+        # last pass's.
+        for _ in range(self.cfg.roi_iters):
+            feats, count = roi_crop(xyz, floor, boxes[None], self.cfg, generator)
+            out = self.roi(feats[0], count[0])
+            boxes = roi_apply(boxes, out)
         p = torch.sigmoid(out[:, 0])
-        return roi_apply(boxes, out), p * scores if self.cfg.roi_score == "product" else p
+        return boxes, p * scores if self.cfg.roi_score == "product" else p
 
     @torch.no_grad()
     def decode(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -568,7 +568,8 @@ def train_roi(
     checkpoint: Annotated[Path | None, typer.Option(help="The first stage the crops came "
                                                          "from (default: shipped).")] = None,
     time_budget: Annotated[float, typer.Option(min=0.01, help="Minutes of training.")] = 30.0,
-    lr: Annotated[float, typer.Option(help="Adam's learning rate.")] = 1e-3,
+    lr: Annotated[float, typer.Option(help="Adam's learning rate.")] = 2e-3,
+    batch_size: Annotated[int, typer.Option(min=2, help="Crops per step.")] = 128,
     threads: Annotated[int | None, typer.Option(min=1, help="Torch threads.")] = None,
 ) -> None:
     """Train the detector's second stage on crops; writes the first stage plus the head."""
@@ -583,7 +584,8 @@ def train_roi(
     from robocal.model.roi_train import RoiTrainConfig
     from robocal.model.roi_train import train_roi as run
 
-    rcfg = RoiTrainConfig(time_budget_min=time_budget, lr=lr, threads=threads)
+    rcfg = RoiTrainConfig(time_budget_min=time_budget, lr=lr, batch_size=batch_size,
+                          threads=threads)
     with _refused(ValueError):  # no crops in the files
         best = run(crops_dir, checkpoint or DEFAULT_WEIGHTS, out, rcfg, log=typer.echo)
     typer.echo(f"best: {best}")

@@ -20,6 +20,7 @@ import torch
 from robocal.model.checkpoint import load_checkpoint, read_checkpoint
 from robocal.model.dataset import Dataset
 from robocal.model.detector import DEFAULT_WEIGHTS, Detector
+from robocal.model.pointops import region_select, region_select_naive
 from robocal.model.roi_train import (
     CropConfig,
     RoiTrainConfig,
@@ -299,11 +300,14 @@ def test_second_stage_is_optional_and_old_weights_load_strictly() -> None:
     plain = VoteNet(get_config("cpu"))
     assert plain.roi is None
     assert not any(k.startswith("roi.") for k in plain.state_dict())
-    # load_checkpoint loads strictly: the shipped weights (no roi in their config) still do.
-    for path in (DEFAULT_WEIGHTS, DEFAULT_WEIGHTS.with_name("husky_iiwa-v1.pt")):
-        model, ckpt = load_checkpoint(path)
-        assert model.roi is None and not model.cfg.roi, path
-        assert not any(k.startswith("roi.") for k in ckpt["model"]), path
+    # load_checkpoint loads strictly: weights from before the second stage (no roi in their
+    # config) still do, and the shipped ones (version 3) carry it.
+    for v in ("v1", "v2"):
+        model, ckpt = load_checkpoint(DEFAULT_WEIGHTS.with_name(f"husky_iiwa-{v}.pt"))
+        assert model.roi is None and not model.cfg.roi, v
+        assert not any(k.startswith("roi.") for k in ckpt["model"]), v
+    model, _ = load_checkpoint(DEFAULT_WEIGHTS)
+    assert isinstance(model.roi, RoiHead) and model.cfg.roi
 
 
 def test_config_round_trips_the_roi_fields() -> None:
@@ -555,3 +559,24 @@ def test_jittered_boxes_counts_wrapping_and_flips() -> None:
     np.testing.assert_allclose(jittered_boxes(gt, 2, rng, still), np.repeat(gt, 2, axis=0))
     flipped = jittered_boxes(gt, 2, rng, replace(still, flip_prob=1.0))
     np.testing.assert_allclose(_wrap(flipped[:, 6] - np.repeat(gt[:, 6], 2) - np.pi), 0, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_region_select_kernel_matches_the_torch_path(seed: int) -> None:
+    """The CPU scan (numba) and the batched torch path (what CUDA runs) keep the same
+    points in the same order, and count the same, for boxes dense and sparse in points."""
+    g = torch.Generator().manual_seed(seed)
+    B, N, M, K = 2, 3000, 5, 64
+    xyz = torch.rand(B, N, 3, generator=g) * torch.tensor([4.0, 4.0, 2.0]) - 2.0
+    boxes = torch.cat([torch.rand(B, M, 3, generator=g) * 3 - 1.5,
+                       torch.tensor([1.31, 0.7, 1.24]).expand(B, M, 3),
+                       torch.rand(B, M, 1, generator=g) * 6.3 - 3.15], dim=-1)
+    offset = torch.rand(B, M, 3, generator=g) * 0.4 - 0.2
+    half = torch.rand(B, M, 3, generator=g) * 0.6 + 0.05  # some regions hold < K points
+    half[:, 0] = 1.0  # and one more than K
+    order = torch.randperm(N, generator=g)
+    idx, count = region_select(xyz, boxes, offset, half, order, K)
+    ref_idx, ref_count = region_select_naive(xyz, boxes, offset, half, order, K)
+    assert torch.equal(count, ref_count)
+    assert (count < K).any() and (count > K).any()
+    assert torch.equal(idx, ref_idx)
