@@ -83,7 +83,7 @@ class Detector:
         results = []
         for cloud, (first, floor) in zip(finite, self.first_stage(finite), strict=True):
             if self.model.roi is not None and first:
-                first = self._second_stage(cloud, floor, first)
+                first = self.second_stage(cloud, floor, first)
             results.append(first)
         return results[0] if single else results
 
@@ -110,7 +110,7 @@ class Detector:
                 results[i] = (self._postprocess(boxes_np[b], scores_np[b]), float(floors[b]))
         return results
 
-    def _second_stage(self, points: np.ndarray, floor: float,
+    def second_stage(self, points: np.ndarray, floor: float,
                       first: list[Detection]) -> list[Detection]:
         """The best roi_proposals first-stage detections, judged and refined on the whole
         cloud (N,3) (not the subsample: a far robot keeps all its points), NMS again."""

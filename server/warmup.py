@@ -39,6 +39,14 @@ def warm_up(det: Any, max_batch: int) -> None:
     if len(clouds) > 1:
         det.detect(clouds)
     det.detect(clouds[0])
+    if getattr(det.model, "roi", None) is not None:
+        # The second stage (its numba crop kernel) runs only where the first stage finds
+        # something, which a warm-up cloud need not give: run it on a box of its own.
+        from robocal.model.detector import Detection
+
+        box = np.array([0.15, 2.15, -1.0, 1.31, 0.7, 1.24, 0.0])
+        det.second_stage(clouds[0], -1.6, [Detection(score=1.0, box=box,
+                                                     T_upright_base=np.eye(4))])
     # rvl loads or compiles its kernels on first use: a second or so.
     depth = np.full((8, 8), 1000, np.uint16)
     for codec in CODECS:

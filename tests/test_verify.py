@@ -17,7 +17,7 @@ import pytest
 
 from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle, yaw_of
 from robocal.model.dataset import Dataset
-from robocal.model.detector import Detector
+from robocal.model.detector import DEFAULT_WEIGHTS, Detector
 from robocal.model.profiles import load_profile
 from robocal.model.refine import PoseFitter
 from robocal.model.robot_model import build_robot_model, load_robot_model
@@ -112,7 +112,9 @@ def test_refinement_recovers_the_truth(arm_moving: Dataset, fitter: PoseFitter,
 
 
 def test_look_alikes_and_empty_rooms_never_verify(decoys: Dataset, fitter: PoseFitter) -> None:
-    det = Detector.load()
+    # Version 1, a detector known to fire on look-alikes: the shipped one (version 3) seldom
+    # does, and verification must be tested on the detections it has to refute.
+    det = Detector.load(DEFAULT_WEIGHTS.with_name("husky_iiwa-v1.pt"))
     tried = 0
     for fid in decoys.ids:
         s = decoys.sample(fid)
@@ -181,7 +183,6 @@ def test_a_real_robot_free_frame_the_detector_fires_on_does_not_verify(fitter) -
     from robocal.geometry.sensors import Sensor
     from robocal.geometry.transforms import transform_points
     from robocal.geometry.upright import T_world_upright
-    from robocal.model.detector import DEFAULT_WEIGHTS
 
     z = np.load(Path(__file__).parent / "data" / "tum_fr1_plant_one_frame.npz")
     K = z["K"]

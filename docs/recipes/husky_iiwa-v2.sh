@@ -1,5 +1,6 @@
 #!/bin/bash
-# How model/weights/husky_iiwa.pt (v2, issue #12) was made: every command, in order.
+# How model/weights/husky_iiwa-v2.pt (v2, issue #12; shipped as husky_iiwa.pt until v3) was made:
+# every command, in order.
 #
 #     bash docs/recipes/husky_iiwa-v2.sh WORK_DIR [REAL_DIR]
 #
@@ -70,4 +71,4 @@ args=()
 for m in "$M"/*; do args+=(--data "$m"); done
 robocal train "${args[@]}" --val $D/s1_val --out $W/run2 --config cpu --init $CK \
   --lr 5e-4 --time-budget 65 $(resume $W/run2)
-robocal export $W/run2/last.pt model/weights/husky_iiwa.pt
+robocal export $W/run2/last.pt model/weights/husky_iiwa-v2.pt

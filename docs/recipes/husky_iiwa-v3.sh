@@ -18,6 +18,6 @@ robocal crops $R/train-negatives/tum_fr1_xyz $R/train-negatives/tum_fr1_plant \
   --passes 4 --checkpoint $V2 --out $C &
 robocal crops $D/s2_neg $D/s2_a $D/s2_b $D/s2_c $D/s2_d --checkpoint $V2 --out $C
 wait
-robocal crops $D/s1_neg --checkpoint $V2 --out $C
+robocal crops $D/s1_neg --checkpoint $V2 --out $C  # (here: in the first process, after the real frames)
 robocal train-roi $C --checkpoint $V2 --out $W/run_roi --time-budget 30
 robocal export $W/run_roi/best.pt model/weights/husky_iiwa.pt
