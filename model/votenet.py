@@ -97,7 +97,10 @@ class VoteNetConfig:
     roi_margin_top: float = 0.8  # m above the box: the arm reaching up
     roi_mlp: tuple[int, ...] = (32, 64, 128)
     roi_fc: tuple[int, ...] = (128, 64)
-    roi_score: str = "roi"  # "roi": the second stage's probability; "product": times stage 1's
+    # "product": the second stage's probability times the first stage's score; "roi": the
+    # second stage's alone. Measured on the validation set (seed 12000, 200 frames): AP@0.5
+    # 0.940 against 0.939, robot-free frames fired on 0 of 33 against 5 (docs/model-card.md).
+    roi_score: str = "product"
     roi_iters: int = 1  # passes of the head, each on the crops of the last one's boxes
 
     def __post_init__(self) -> None:

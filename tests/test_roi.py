@@ -351,7 +351,7 @@ def _refine_inputs(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
 
 def test_refine_shapes_scores_and_product() -> None:
     torch.manual_seed(0)
-    model = VoteNet(SMALL_HEAD).eval()
+    model = VoteNet(replace(SMALL_HEAD, roi_score="roi")).eval()
     xyz, floor, boxes, scores = _refine_inputs()
     gen = torch.Generator().manual_seed(0)
     refined, p = model.refine(xyz, floor, boxes, scores, gen)
@@ -371,8 +371,8 @@ def test_refine_shapes_scores_and_product() -> None:
 
 
 def test_refine_equals_the_head_on_whole_cloud_crops() -> None:
-    """The points refine leaves out (beyond every box's reach) change nothing: on a cloud that
-    lies wholly inside the boxes' regions it is roi_crop + RoiHead + roi_apply on all of it."""
+    """refine is roi_crop + RoiHead + roi_apply on the whole cloud (a cloud wholly inside the
+    boxes' regions), its score the head's probability times the first stage's."""
     torch.manual_seed(1)
     model = VoteNet(SMALL_HEAD).eval()
     rng = np.random.default_rng(1)
@@ -389,7 +389,7 @@ def test_refine_equals_the_head_on_whole_cloud_crops() -> None:
         )
         out = model.roi(feats[0], count[0])
     torch.testing.assert_close(got[0], roi_apply(boxes, out))
-    torch.testing.assert_close(got[1], torch.sigmoid(out[:, 0]))
+    torch.testing.assert_close(got[1], torch.sigmoid(out[:, 0]) * scores)  # "product"
 
 
 def test_refine_with_every_box_far_from_the_cloud() -> None:
