@@ -33,7 +33,9 @@ DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "husky_iiwa.pt"
 
 @dataclass
 class Detection:
-    score: float  # objectness, softmax probability (a second stage: its own probability)
+    # objectness, softmax probability; with a second stage, its probability (times the first
+    # stage's, cfg.roi_score "product")
+    score: float
     box: np.ndarray  # (7,) [cx, cy, cz, l, w, h, yaw], upright frame
     T_upright_base: np.ndarray  # (4,4) the robot's base pose in the upright frame
 
@@ -111,7 +113,7 @@ class Detector:
         return results
 
     def second_stage(self, points: np.ndarray, floor: float,
-                      first: list[Detection]) -> list[Detection]:
+                     first: list[Detection]) -> list[Detection]:
         """The best roi_proposals first-stage detections, judged and refined on the whole
         cloud (N,3) (not the subsample: a far robot keeps all its points), NMS again."""
         first = first[: self.cfg.roi_proposals]
