@@ -348,7 +348,7 @@ def roi_crop(xyz: torch.Tensor, floor: torch.Tensor, boxes: torch.Tensor, cfg: V
     """
     B, N, _ = xyz.shape
     M, K = boxes.shape[1], cfg.roi_points
-    if N == 0:  # no point near any box: nothing inside any region
+    if N == 0:  # an empty cloud: nothing inside any region
         return (xyz.new_zeros(B, M, ROI_IN, K),
                 torch.zeros(B, M, dtype=torch.long, device=xyz.device))
     centre, half = roi_region(boxes, cfg)  # (B,M,3) each, in the box's frame
