@@ -31,6 +31,8 @@ CHECKPOINT_FORMAT = "robocal-votenet"
 CHECKPOINT_VERSION = 1
 # What load_checkpoint needs to rebuild a detector; a file without them is not one of ours.
 REQUIRED_KEYS = ("config", "profile", "model")
+# What only resuming a training run needs: export_weights strips these for shipping.
+TRAINING_ONLY_KEYS = ("optimizer", "scheduler", "rng")
 
 
 class _Config(Protocol):
@@ -127,7 +129,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
 def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
     """Strip a training checkpoint to what inference needs (no optimiser state): to ship."""
     ckpt = read_checkpoint(checkpoint)
-    for k in ("optimizer", "scheduler", "rng"):
+    for k in TRAINING_ONLY_KEYS:
         ckpt.pop(k, None)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

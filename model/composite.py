@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robocal.geometry.boxes import box_corners
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import inv_T, make_T, rot_z, transform_points
 from robocal.geometry.upright import R_zup_from_yup
@@ -510,15 +511,14 @@ class Compositor:
             hit |= np.all((cand >= lo) & (cand <= hi), axis=1)
         return int(hit.sum())
 
-    def _box_in_view(self, T_cam_base: np.ndarray) -> float:
+    def _box_in_view(self, T_camera_base: np.ndarray) -> float:
         """The share of the robot box's 8 corners and centre in front of the camera and
         inside the image."""
         prof, K = self.profile, self.rf.K
         assert K is not None
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
-                         + [[0, 0, 0]], dtype=np.float64)
-        corners_b = prof.box_center_base + 0.5 * signs * prof.box_size
-        P = transform_points(T_cam_base, corners_b)
+        box_base = np.r_[prof.box_center_base, prof.box_size, 0.0]
+        p_base = np.vstack([box_corners(box_base), prof.box_center_base])
+        P = transform_points(T_camera_base, p_base)
         h, w = self.rf.depth.shape[1:]
         z = np.maximum(P[:, 2], 1e-9)
         col, row = K[0, 0] * P[:, 0] / z + K[0, 2], K[1, 1] * P[:, 1] / z + K[1, 2]
@@ -600,9 +600,8 @@ class Compositor:
                                  & (dm <= rf.sensor.max_m)))
             if visible < cfg.min_visible_points:
                 continue
-            T_wc = T_WORLD_FLOOR @ T_floor_camera
             return Composite(
-                depth=out, robot_mask=wins, T_world_camera=T_wc,
+                depth=out, robot_mask=wins, T_world_camera=T_WORLD_FLOOR @ T_floor_camera,
                 T_world_base=T_WORLD_FLOOR @ T_floor_base, T_floor_base=T_floor_base, joints=joints,
                 visible_points=visible,
                 placement={"floor_xy_m": [float(xy[0]), float(xy[1])], "yaw": yaw,

@@ -32,10 +32,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from robocal.geometry.transforms import wrap_angle
 from robocal.model.augment import AugmentConfig, augment
-from robocal.model.checkpoint import read_checkpoint, save_atomic
+from robocal.model.checkpoint import TRAINING_ONLY_KEYS, read_checkpoint, save_atomic
 from robocal.model.dataset import Dataset
 from robocal.model.detector import Detector
+from robocal.model.train import usable_indices
 from robocal.model.votenet import VoteNet, VoteNetConfig, roi_crop, roi_loss
 
 
@@ -77,8 +79,7 @@ def jittered_boxes(gt: np.ndarray, n: int, rng: np.random.Generator, ccfg: CropC
     b[:, :2] += rng.normal(0, ccfg.jitter_xy, (len(b), 2))
     b[:, 2] += rng.normal(0, ccfg.jitter_z, len(b))
     b[:, 6] += np.radians(rng.normal(0, ccfg.jitter_yaw_deg, len(b)))
-    b[:, 6] += np.pi * (rng.random(len(b)) < ccfg.flip_prob)
-    b[:, 6] = np.remainder(b[:, 6] + np.pi, 2 * np.pi) - np.pi
+    b[:, 6] = wrap_angle(b[:, 6] + np.pi * (rng.random(len(b)) < ccfg.flip_prob))
     return b
 
 
@@ -100,12 +101,13 @@ def build_crops(data: Sequence[str | Path], checkpoint: str | Path | None, out_d
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
     for root, n_pass in zip(map(Path, data), passes, strict=True):
-        path = out_dir / f"{root.name}-{_key(root):08x}.npz"
+        key = _key(root)
+        path = out_dir / f"{root.name}-{key:08x}.npz"
         files.append(path)
         if path.exists():
             continue
         ds = Dataset(root)
-        frames = [i for i in range(len(ds)) if (lb := ds.label(i)) is not None and lb.usable]
+        frames = usable_indices(ds)
         acc: dict[str, list[np.ndarray]] = {k: [] for k in
                                             ("feats", "count", "boxes", "gt", "label",
                                              "score1", "frame")}
@@ -113,7 +115,7 @@ def build_crops(data: Sequence[str | Path], checkpoint: str | Path | None, out_d
         for j0 in range(0, len(jobs), batch):
             clouds, truths = [], []
             for i, p in jobs[j0:j0 + batch]:
-                rng = np.random.default_rng([ccfg.seed, _key(root), i, p])
+                rng = np.random.default_rng([ccfg.seed, key, i, p])
                 s = ds.sample(i)
                 pts = s.points[np.isfinite(s.points).all(axis=1)]
                 if len(pts) == 0:
@@ -146,7 +148,7 @@ def build_crops(data: Sequence[str | Path], checkpoint: str | Path | None, out_d
                 progress(len(jobs[j0:j0 + batch]))
         arrays = {k: (np.concatenate(v) if v else np.zeros((0,))) for k, v in acc.items()}
         tmp = path.with_name(f".{path.name}.tmp.npz")
-        np.savez(tmp, root=np.array(str(root)), key=np.array(_key(root)),
+        np.savez(tmp, root=np.array(str(root)), key=np.array(key),
                  crop_config=np.array(json.dumps(asdict(ccfg))), **arrays)
         tmp.replace(path)
     return files
@@ -209,7 +211,11 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
     base = read_checkpoint(checkpoint)
     cfg = replace(VoteNetConfig.from_dict(base["config"]), roi=True)
     model = VoteNet(cfg)
-    model.load_state_dict(base["model"], strict=False)  # the head is new
+    # The head may be new (a first stage alone) or go on training (a checkpoint with one);
+    # everything else must match the first stage exactly.
+    missing, unexpected = model.load_state_dict(base["model"], strict=False)
+    if unexpected or any(not k.startswith("roi.") for k in missing):
+        raise ValueError(f"{checkpoint}: its weights do not match its config's network")
     head = model.roi
     assert head is not None
     out_dir = Path(out_dir)
@@ -294,7 +300,7 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
 def _checkpoint(base: dict[str, Any], model: VoteNet, roi_meta: dict[str, Any]
                 ) -> dict[str, Any]:
     """The first stage's checkpoint (inference part) with the whole network and roi meta."""
-    ckpt = {k: v for k, v in base.items() if k not in ("optimizer", "scheduler", "rng")}
+    ckpt = {k: v for k, v in base.items() if k not in TRAINING_ONLY_KEYS}
     ckpt["config"] = model.cfg.to_dict()
     ckpt["model"] = {k: v.detach().clone() for k, v in model.state_dict().items()}
     ckpt["meta"] = {**base.get("meta", {}), "roi": roi_meta,

@@ -325,6 +325,13 @@ class Proposals(nn.Module):
 ROI_IN = 4  # per crop point: x, y, z in the region (each in [-1, 1]), height above the floor
 
 
+def rotate_yaw(v: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """(...,3) vectors rotated by yaw (...) about z: a box's frame to the cloud's; -yaw back."""
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    return torch.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1],
+                        v[..., 2]], dim=-1)
+
+
 def roi_region(boxes: torch.Tensor, cfg: VoteNetConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """(...,7) boxes -> the crop region in each box's frame: centre (...,3) and half extents
     (...,3). The region is the box grown by the margins; its z is not symmetric about cz."""
@@ -359,11 +366,7 @@ def roi_crop(xyz: torch.Tensor, floor: torch.Tensor, boxes: torch.Tensor, cfg: V
     rep = torch.arange(K, device=xyz.device)[None, None] % count.clamp(min=1)[..., None]
     idx = idx.gather(-1, rep)  # (B,M,K)
     p = xyz.gather(1, idx.reshape(B, M * K, 1).expand(-1, -1, 3)).view(B, M, K, 3)
-    d = p - boxes[:, :, None, :3]
-    c = torch.cos(boxes[..., 6])[..., None]  # (B,M,1)
-    s = torch.sin(boxes[..., 6])[..., None]
-    local = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1],
-                         d[..., 2]], dim=-1)  # rotate by -yaw: (B,M,K,3)
+    local = rotate_yaw(p - boxes[:, :, None, :3], -boxes[..., 6:7])  # (B,M,K,3), box frame
     pts = (local - centre[:, :, None]) / half[:, :, None]
     height = (p[..., 2] - floor[:, None, None]) / 2.0
     feats = torch.cat([pts, height[..., None]], dim=-1)
@@ -399,10 +402,7 @@ class RoiHead(nn.Module):
 
 def roi_apply(boxes: torch.Tensor, roi_out: torch.Tensor) -> torch.Tensor:
     """(R,7) proposals, (R,6) RoiHead outputs -> (R,7) refined boxes (size kept)."""
-    c, s = torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])
-    d = roi_out[:, 1:4]
-    center = boxes[:, :3] + torch.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1],
-                                         d[:, 2]], dim=-1)
+    center = boxes[:, :3] + rotate_yaw(roi_out[:, 1:4], boxes[:, 6])
     yaw = boxes[:, 6] + torch.atan2(roi_out[:, 5], roi_out[:, 4])
     yaw = torch.remainder(yaw + math.pi, 2 * math.pi) - math.pi
     return torch.cat([center, boxes[:, 3:6], yaw[:, None]], dim=-1)
@@ -411,9 +411,7 @@ def roi_apply(boxes: torch.Tensor, roi_out: torch.Tensor) -> torch.Tensor:
 def roi_targets(boxes: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(R,7) proposals, (R,7) their assigned true boxes -> centre offset (R,3) in the
     proposal's frame and heading correction (R,2) (cos d, sin d): what RoiHead regresses."""
-    c, s = torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])
-    d = gt[:, :3] - boxes[:, :3]
-    offset = torch.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], -1)
+    offset = rotate_yaw(gt[:, :3] - boxes[:, :3], -boxes[:, 6])
     dyaw = gt[:, 6] - boxes[:, 6]
     return offset, torch.stack([torch.cos(dyaw), torch.sin(dyaw)], dim=-1)
 
