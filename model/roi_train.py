@@ -50,6 +50,11 @@ class CropConfig:
     jitter_z: float = 0.05  # m, std
     jitter_yaw_deg: float = 12.0  # std
     flip_prob: float = 0.3  # a jittered box turned around by pi
+    # A jittered box given any heading (uniform). The first stage's proposals on truncated,
+    # far or occluded robots are often 30-150 degrees off (held-out synthetic and composite
+    # frames), outside what 12-degree jitter and flips teach the head to correct. 0 in
+    # version 3's crops; version 4's recipe uses 0.25.
+    any_yaw_prob: float = 0.0
     seed: int = 0
 
 
@@ -72,7 +77,8 @@ def label_boxes(boxes: np.ndarray, gt: np.ndarray, ccfg: CropConfig
 
 def jittered_boxes(gt: np.ndarray, n: int, rng: np.random.Generator, ccfg: CropConfig
                    ) -> np.ndarray:
-    """(K,7) true boxes -> (K*n,7) copies moved and turned a little, some turned around."""
+    """(K,7) true boxes -> (K*n,7) copies moved and turned a little, some turned around,
+    some (``any_yaw_prob``) given any heading."""
     if len(gt) == 0 or n == 0:
         return np.zeros((0, 7))
     b = np.repeat(gt, n, axis=0).astype(np.float64)
@@ -80,6 +86,10 @@ def jittered_boxes(gt: np.ndarray, n: int, rng: np.random.Generator, ccfg: CropC
     b[:, 2] += rng.normal(0, ccfg.jitter_z, len(b))
     b[:, 6] += np.radians(rng.normal(0, ccfg.jitter_yaw_deg, len(b)))
     b[:, 6] = wrap_angle(b[:, 6] + np.pi * (rng.random(len(b)) < ccfg.flip_prob))
+    if ccfg.any_yaw_prob > 0:  # drawn after the rest: any_yaw_prob 0 keeps version 3's boxes
+        turn = rng.random(len(b)) < ccfg.any_yaw_prob
+        b[turn, 6] = wrap_angle(gt[np.repeat(np.arange(len(gt)), n)[turn], 6]
+                                + rng.uniform(-np.pi, np.pi, int(turn.sum())))
     return b
 
 

@@ -102,6 +102,12 @@ class VoteNetConfig:
     # 0.940 against 0.939, robot-free frames fired on 0 of 33 against 5 (docs/model-card.md).
     roi_score: str = "product"
     roi_iters: int = 1  # passes of the head, each on the crops of the last one's boxes
+    # Heading hypotheses per proposal: the head judges crops at yaw + 2 pi k / roi_turns and
+    # the corrected boxes are averaged (centre, and heading as a vector), weighted by its
+    # probabilities, which are averaged for the score. A head trained on crops with any
+    # heading (roi_train.CropConfig.any_yaw_prob) then corrects a proposal that is 90
+    # degrees off from the hypothesis that is nearly right. 1: version 3's single crop.
+    roi_turns: int = 1
 
     def __post_init__(self) -> None:
         n = len(self.sa_npoint)
@@ -112,6 +118,8 @@ class VoteNetConfig:
             raise ValueError(f"heading must be 'bins' or 'direct', got {self.heading!r}")
         if self.roi_iters < 1:
             raise ValueError(f"roi_iters must be >= 1, got {self.roi_iters}")
+        if self.roi_turns < 1:
+            raise ValueError(f"roi_turns must be >= 1, got {self.roi_turns}")
         if self.roi_score not in ("roi", "product"):
             raise ValueError(f"roi_score must be 'roi' or 'product', got {self.roi_score!r}")
 
@@ -408,6 +416,26 @@ def roi_apply(boxes: torch.Tensor, roi_out: torch.Tensor) -> torch.Tensor:
     return torch.cat([center, boxes[:, 3:6], yaw[:, None]], dim=-1)
 
 
+def turned(boxes: torch.Tensor, turns: int) -> torch.Tensor:
+    """(M,7) boxes -> (M*turns,7): each box at yaw + 2 pi k / turns, k = 0..turns-1 (box m's
+    hypotheses are rows m*turns .. m*turns+turns-1)."""
+    k = torch.arange(turns, device=boxes.device, dtype=boxes.dtype) * (2 * math.pi / turns)
+    out = boxes[:, None].repeat(1, turns, 1)
+    yaw = torch.remainder(out[..., 6] + k + math.pi, 2 * math.pi) - math.pi
+    return torch.cat([out[..., :6], yaw[..., None]], dim=-1).reshape(-1, 7)
+
+
+def fuse_turns(boxes: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """(M,T,7) one proposal's refined hypotheses, (M,T) their probabilities -> (M,7): the
+    centre and size averaged and the heading the vector mean, weighted by p (a floor of
+    1e-6 keeps the weights defined when the head rejects every hypothesis)."""
+    w = p.clamp(min=1e-6)
+    w = w / w.sum(-1, keepdim=True)  # (M,T)
+    mean = (w[..., None] * boxes[..., :6]).sum(1)  # (M,6)
+    yaw = torch.atan2((w * torch.sin(boxes[..., 6])).sum(1), (w * torch.cos(boxes[..., 6])).sum(1))
+    return torch.cat([mean, yaw[:, None]], dim=-1)
+
+
 def roi_targets(boxes: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(R,7) proposals, (R,7) their assigned true boxes -> centre offset (R,3) in the
     proposal's frame and heading correction (R,2) (cos d, sin d): what RoiHead regresses."""
@@ -458,11 +486,15 @@ class VoteNet(nn.Module):
         # Each further pass crops again around the corrected boxes (a cascade with one head:
         # corrected boxes lie within the jitter the head was trained on); the score is the
         # last pass's.
+        M, T = len(boxes), self.cfg.roi_turns
         for _ in range(self.cfg.roi_iters):
-            feats, count = roi_crop(xyz, floor, boxes[None], self.cfg, generator)
+            hyp = turned(boxes, T)  # (M*T,7)
+            feats, count = roi_crop(xyz, floor, hyp[None], self.cfg, generator)
             out = self.roi(feats[0], count[0])
-            boxes = roi_apply(boxes, out)
-        p = torch.sigmoid(out[:, 0])
+            p = torch.sigmoid(out[:, 0]).view(M, T)
+            refined = roi_apply(hyp, out)
+            boxes = refined if T == 1 else fuse_turns(refined.view(M, T, 7), p)
+        p = p.mean(-1)
         return boxes, p * scores if self.cfg.roi_score == "product" else p
 
     @torch.no_grad()

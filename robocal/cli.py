@@ -535,6 +535,11 @@ def crops(
     passes: Annotated[list[int] | None, typer.Option(
         help="Augmented passes over a dataset: once, or once per dataset in order.")] = None,
     seed: Annotated[int, typer.Option(help="Seeds the augmentation and the jitter.")] = 0,
+    jitter_boxes: Annotated[int, typer.Option(
+        min=0, help="Jittered true boxes per robot per pass.")] = 2,
+    any_yaw: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="Share of the jittered boxes given any heading (version 3: 0; "
+                               "version 4: 0.25).")] = 0.0,
 ) -> None:
     """Crop every frame's first-stage proposals (and jittered true boxes) for train-roi."""
     for d in data:
@@ -554,7 +559,8 @@ def crops(
     total = sum(len(Dataset(d)) * k for d, k in zip(data, n_pass, strict=True))
     with Progress() as bar:
         task = bar.add_task("cropping", total=total)
-        files = build_crops(data, checkpoint, out, passes=n_pass, ccfg=CropConfig(seed=seed),
+        ccfg = CropConfig(seed=seed, jitter_boxes=jitter_boxes, any_yaw_prob=any_yaw)
+        files = build_crops(data, checkpoint, out, passes=n_pass, ccfg=ccfg,
                             progress=lambda n: bar.advance(task, n))
     for f in files:
         typer.echo(str(f))

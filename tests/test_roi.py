@@ -35,12 +35,14 @@ from robocal.model.votenet import (
     RoiHead,
     VoteNet,
     VoteNetConfig,
+    fuse_turns,
     get_config,
     roi_apply,
     roi_crop,
     roi_loss,
     roi_region,
     roi_targets,
+    turned,
 )
 from tests.test_server_helpers import write_random_checkpoint
 from tests.test_votenet import make_dataset, synthetic_scene
@@ -322,6 +324,7 @@ def test_config_round_trips_the_roi_fields() -> None:
         roi_mlp=(32, 64),
         roi_fc=(64,),
         roi_score="product",
+        roi_turns=4,
     )
     assert VoteNetConfig.from_dict(cfg.to_dict()) == cfg
     assert VoteNetConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg  # lists
@@ -330,6 +333,8 @@ def test_config_round_trips_the_roi_fields() -> None:
     assert not VoteNetConfig.from_dict(old).roi
     with pytest.raises(ValueError, match="roi_score"):
         get_config("cpu", roi=True, roi_score="max")
+    with pytest.raises(ValueError, match="roi_turns"):
+        get_config("cpu", roi=True, roi_turns=0)
 
 
 def _refine_inputs(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -390,6 +395,74 @@ def test_refine_equals_the_head_on_whole_cloud_crops() -> None:
         out = model.roi(feats[0], count[0])
     torch.testing.assert_close(got[0], roi_apply(boxes, out))
     torch.testing.assert_close(got[1], torch.sigmoid(out[:, 0]) * scores)  # "product"
+
+
+def test_turned_gives_each_box_its_headings_in_order() -> None:
+    boxes = torch.tensor(
+        [[1.0, 2.0, 0.6, 1.3, 0.7, 1.2, 3.0], [0.0, -1.0, 0.5, 1.0, 0.6, 1.0, -0.2]]
+    )
+    hyp = turned(boxes, 4)
+    assert hyp.shape == (8, 7)
+    for m in range(2):
+        for k in range(4):
+            row = hyp[4 * m + k]
+            torch.testing.assert_close(row[:6], boxes[m, :6])
+            want = _wrap(float(boxes[m, 6]) + k * math.pi / 2)
+            assert abs(_wrap(float(row[6]) - want)) < 1e-6 and -math.pi <= float(row[6]) < math.pi
+    torch.testing.assert_close(turned(boxes, 1), boxes)
+
+
+def _fuse_reference(boxes: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """One proposal at a time: weighted means, the heading as the angle of the weighted sum
+    of unit vectors."""
+    out = []
+    for b, w in zip(boxes, np.maximum(p, 1e-6), strict=True):
+        w = w / w.sum()
+        yaw = math.atan2(float(np.sum(w * np.sin(b[:, 6]))), float(np.sum(w * np.cos(b[:, 6]))))
+        out.append([*(w[:, None] * b[:, :6]).sum(0), yaw])
+    return np.array(out)
+
+
+def test_fuse_turns_matches_a_reference_and_its_limits() -> None:
+    rng = np.random.default_rng(3)
+    boxes = rng.normal(0, 1, (6, 4, 7))
+    boxes[..., 6] = rng.uniform(-np.pi, np.pi, (6, 4))
+    p = rng.uniform(0, 1, (6, 4))
+    got = fuse_turns(torch.tensor(boxes), torch.tensor(p)).numpy()
+    np.testing.assert_allclose(got[:, :6], _fuse_reference(boxes, p)[:, :6], rtol=1e-9)
+    np.testing.assert_allclose(_wrap(got[:, 6] - _fuse_reference(boxes, p)[:, 6]), 0, atol=1e-9)
+    # Headings either side of +-pi average to pi, not to 0 (vectors, not angles).
+    wrap = np.zeros((1, 2, 7))
+    wrap[0, :, 6] = [math.pi - 0.1, -math.pi + 0.1]
+    yaw = float(fuse_turns(torch.tensor(wrap), torch.ones(1, 2, dtype=torch.float64))[0, 6])
+    assert abs(_wrap(yaw - math.pi)) < 1e-9
+    # A hypothesis the head is sure of dominates; one it rejects counts for nothing.
+    sure = torch.tensor([[1.0, 1e-9, 1e-9, 1e-9]], dtype=torch.float64)
+    np.testing.assert_allclose(fuse_turns(torch.tensor(boxes[:1]), sure)[0].numpy(),
+                               boxes[0, 0], atol=1e-5)
+    # Every hypothesis rejected: still defined (the plain mean).
+    zero = fuse_turns(torch.tensor(boxes[:1]), torch.zeros(1, 4, dtype=torch.float64))
+    np.testing.assert_allclose(zero[0, :6].numpy(), boxes[0, :, :6].mean(0), rtol=1e-9)
+
+
+def test_refine_with_turns_is_the_fused_head_on_turned_crops() -> None:
+    """roi_turns 4: the head runs on the crops of each proposal turned by 0, 90, 180 and 270
+    degrees; the boxes are the fused corrections, the score the mean probability (times the
+    first stage's)."""
+    torch.manual_seed(2)
+    cfg = replace(SMALL_HEAD, roi_turns=4)
+    model = VoteNet(cfg).eval()
+    xyz, floor, boxes, scores = _refine_inputs(2)
+    got = model.refine(xyz, floor, boxes, scores, torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        hyp = turned(boxes, 4)
+        feats, count = roi_crop(xyz, floor, hyp[None], cfg, torch.Generator().manual_seed(7))
+        out = model.roi(feats[0], count[0])
+        p = torch.sigmoid(out[:, 0]).view(5, 4)
+        want = fuse_turns(roi_apply(hyp, out).view(5, 4, 7), p)
+    torch.testing.assert_close(got[0], want)
+    torch.testing.assert_close(got[1], p.mean(-1) * scores)
+    assert got[0].shape == (5, 7) and torch.all(got[0][:, 6].abs() <= math.pi)
 
 
 def test_refine_with_every_box_far_from_the_cloud() -> None:
@@ -559,6 +632,21 @@ def test_jittered_boxes_counts_wrapping_and_flips() -> None:
     np.testing.assert_allclose(jittered_boxes(gt, 2, rng, still), np.repeat(gt, 2, axis=0))
     flipped = jittered_boxes(gt, 2, rng, replace(still, flip_prob=1.0))
     np.testing.assert_allclose(_wrap(flipped[:, 6] - np.repeat(gt[:, 6], 2) - np.pi), 0, atol=1e-12)
+
+
+def test_jittered_boxes_any_heading_keeps_the_rest_of_the_draw() -> None:
+    gt = np.array([[0.0, 1.0, 0.6, 1.3, 0.7, 1.2, 3.1], [2.0, 1.0, 0.6, 1.3, 0.7, 1.2, -0.5]])
+    plain = jittered_boxes(gt, 1000, np.random.default_rng(4), CCFG)
+    anyh = jittered_boxes(gt, 1000, np.random.default_rng(4), replace(CCFG, any_yaw_prob=1.0))
+    # The same positions (drawn first); every heading replaced by one uniform about the truth.
+    np.testing.assert_array_equal(anyh[:, :6], plain[:, :6])
+    err = _wrap(anyh[:, 6] - np.repeat(gt[:, 6], 1000))
+    quarter = np.histogram(err, bins=4, range=(-np.pi, np.pi))[0] / len(err)
+    assert np.all((quarter > 0.2) & (quarter < 0.3)), quarter
+    assert np.all((anyh[:, 6] >= -np.pi) & (anyh[:, 6] < np.pi))
+    some = jittered_boxes(gt, 1000, np.random.default_rng(4), replace(CCFG, any_yaw_prob=0.25))
+    changed = np.mean(some[:, 6] != plain[:, 6])
+    assert 0.2 < changed < 0.3, changed
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
