@@ -102,9 +102,9 @@ class VoteNetConfig:
     # 0.940 against 0.939, robot-free frames fired on 0 of 33 against 5 (docs/model-card.md).
     roi_score: str = "product"
     roi_iters: int = 1  # passes of the head, each on the crops of the last one's boxes
-    # Heading hypotheses per proposal: the head judges crops at yaw + 2 pi k / roi_turns and
-    # the corrected boxes are averaged (centre, and heading as a vector), weighted by its
-    # probabilities, which are averaged for the score. A head trained on crops with any
+    # Heading hypotheses per proposal: the head judges crops at yaw + 2 pi k / roi_turns; the
+    # corrected boxes that agree with the most probable one are averaged (fuse_turns), and
+    # the probabilities averaged for the score. A head trained on crops with any
     # heading (roi_train.CropConfig.any_yaw_prob) then corrects a proposal that is 90
     # degrees off from the hypothesis that is nearly right. 1: version 3's single crop.
     roi_turns: int = 1
@@ -425,14 +425,23 @@ def turned(boxes: torch.Tensor, turns: int) -> torch.Tensor:
     return torch.cat([out[..., :6], yaw[..., None]], dim=-1).reshape(-1, 7)
 
 
-def fuse_turns(boxes: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """(M,T,7) one proposal's refined hypotheses, (M,T) their probabilities -> (M,7): the
-    centre and size averaged and the heading the vector mean, weighted by p (a floor of
-    1e-6 keeps the weights defined when the head rejects every hypothesis)."""
+def fuse_turns(boxes: torch.Tensor, p: torch.Tensor, agree_deg: float = 45.0) -> torch.Tensor:
+    """(M,T,7) one proposal's refined hypotheses, (M,T) their probabilities -> (M,7).
+
+    The consensus of the hypotheses that agree with the most probable one (headings within
+    ``agree_deg`` of its): centre and size averaged and the heading the vector mean, weighted
+    by p (floored at 1e-6, so that rejected hypotheses are still defined). A hypothesis the
+    head could not correct (its heading elsewhere) does not pull the others.
+    """
     w = p.clamp(min=1e-6)
-    w = w / w.sum(-1, keepdim=True)  # (M,T)
+    best = w.argmax(-1, keepdim=True)  # (M,1)
+    yaw = boxes[..., 6]
+    d = yaw - yaw.gather(-1, best)
+    agree = torch.cos(d) >= math.cos(math.radians(agree_deg))  # (M,T), the best included
+    w = torch.where(agree, w, torch.zeros_like(w))
+    w = w / w.sum(-1, keepdim=True)
     mean = (w[..., None] * boxes[..., :6]).sum(1)  # (M,6)
-    yaw = torch.atan2((w * torch.sin(boxes[..., 6])).sum(1), (w * torch.cos(boxes[..., 6])).sum(1))
+    yaw = torch.atan2((w * torch.sin(yaw)).sum(1), (w * torch.cos(yaw)).sum(1))
     return torch.cat([mean, yaw[:, None]], dim=-1)
 
 

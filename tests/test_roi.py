@@ -412,11 +412,14 @@ def test_turned_gives_each_box_its_headings_in_order() -> None:
     torch.testing.assert_close(turned(boxes, 1), boxes)
 
 
-def _fuse_reference(boxes: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """One proposal at a time: weighted means, the heading as the angle of the weighted sum
-    of unit vectors."""
+def _fuse_reference(boxes: np.ndarray, p: np.ndarray, agree_deg: float = 45.0) -> np.ndarray:
+    """One proposal at a time: the hypotheses within agree_deg of the most probable one,
+    weighted means, the heading as the angle of the weighted sum of unit vectors."""
     out = []
     for b, w in zip(boxes, np.maximum(p, 1e-6), strict=True):
+        k = int(np.argmax(w))
+        keep = np.abs(_wrap(b[:, 6] - b[k, 6])) <= np.radians(agree_deg) + 1e-12
+        w = np.where(keep, w, 0.0)
         w = w / w.sum()
         yaw = math.atan2(float(np.sum(w * np.sin(b[:, 6]))), float(np.sum(w * np.cos(b[:, 6]))))
         out.append([*(w[:, None] * b[:, :6]).sum(0), yaw])
@@ -425,24 +428,32 @@ def _fuse_reference(boxes: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def test_fuse_turns_matches_a_reference_and_its_limits() -> None:
     rng = np.random.default_rng(3)
-    boxes = rng.normal(0, 1, (6, 4, 7))
-    boxes[..., 6] = rng.uniform(-np.pi, np.pi, (6, 4))
-    p = rng.uniform(0, 1, (6, 4))
+    boxes = rng.normal(0, 1, (50, 4, 7))
+    boxes[..., 6] = rng.uniform(-np.pi, np.pi, (50, 4))
+    boxes[::2, :, 6] = boxes[::2, :1, 6] + rng.normal(0, 0.3, (25, 4))  # half mostly agree
+    p = rng.uniform(0, 1, (50, 4))
     got = fuse_turns(torch.tensor(boxes), torch.tensor(p)).numpy()
-    np.testing.assert_allclose(got[:, :6], _fuse_reference(boxes, p)[:, :6], rtol=1e-9)
-    np.testing.assert_allclose(_wrap(got[:, 6] - _fuse_reference(boxes, p)[:, 6]), 0, atol=1e-9)
+    want = _fuse_reference(boxes, p)
+    np.testing.assert_allclose(got[:, :6], want[:, :6], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(_wrap(got[:, 6] - want[:, 6]), 0, atol=1e-9)
     # Headings either side of +-pi average to pi, not to 0 (vectors, not angles).
     wrap = np.zeros((1, 2, 7))
     wrap[0, :, 6] = [math.pi - 0.1, -math.pi + 0.1]
     yaw = float(fuse_turns(torch.tensor(wrap), torch.ones(1, 2, dtype=torch.float64))[0, 6])
     assert abs(_wrap(yaw - math.pi)) < 1e-9
-    # A hypothesis the head is sure of dominates; one it rejects counts for nothing.
+    # A hypothesis pointing elsewhere does not pull the consensus, however probable.
+    three = np.zeros((1, 3, 7))
+    three[0, :, 0] = [1.0, 1.2, 9.0]
+    three[0, :, 6] = [0.1, 0.2, 2.5]
+    got = fuse_turns(torch.tensor(three), torch.tensor([[0.9, 0.8, 0.85]], dtype=torch.float64))
+    np.testing.assert_allclose(got[0, 0].item(), (0.9 * 1.0 + 0.8 * 1.2) / 1.7, rtol=1e-12)
+    # A hypothesis the head is sure of dominates the ones that agree with it.
     sure = torch.tensor([[1.0, 1e-9, 1e-9, 1e-9]], dtype=torch.float64)
     np.testing.assert_allclose(fuse_turns(torch.tensor(boxes[:1]), sure)[0].numpy(),
                                boxes[0, 0], atol=1e-5)
-    # Every hypothesis rejected: still defined (the plain mean).
-    zero = fuse_turns(torch.tensor(boxes[:1]), torch.zeros(1, 4, dtype=torch.float64))
-    np.testing.assert_allclose(zero[0, :6].numpy(), boxes[0, :, :6].mean(0), rtol=1e-9)
+    # Every hypothesis rejected: still defined and finite.
+    zero = fuse_turns(torch.tensor(boxes[:2]), torch.zeros(2, 4, dtype=torch.float64))
+    assert torch.isfinite(zero).all()
 
 
 def test_refine_with_turns_is_the_fused_head_on_turned_crops() -> None:
