@@ -177,6 +177,9 @@ class RoiTrainConfig:
     w_heading: float = 2.0
     seed: int = 0
     threads: int | None = None
+    # The head's shape for a new head (VoteNetConfig.roi_groups; ignored when the checkpoint
+    # already has one, whose shape it keeps)
+    roi_groups: int = 0
 
 
 def load_crops(files: Sequence[str | Path]) -> dict[str, np.ndarray]:
@@ -219,7 +222,8 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
                                               else [Path(c)]) if not p.name.startswith("."))
     data = load_crops(files)
     base = read_checkpoint(checkpoint)
-    cfg = replace(VoteNetConfig.from_dict(base["config"]), roi=True)
+    cfg = VoteNetConfig.from_dict(base["config"])
+    cfg = cfg if cfg.roi else replace(cfg, roi=True, roi_groups=rcfg.roi_groups)
     model = VoteNet(cfg)
     # The head may be new (a first stage alone) or go on training (a checkpoint with one);
     # everything else must match the first stage exactly.

@@ -97,6 +97,14 @@ class VoteNetConfig:
     roi_margin_top: float = 0.8  # m above the box: the arm reaching up
     roi_mlp: tuple[int, ...] = (32, 64, 128)
     roi_fc: tuple[int, ...] = (128, 64)
+    # Local features in the crop (a set abstraction, as the backbone's): roi_groups of the
+    # crop's points each pool a PointNet over their roi_group_k nearest, and the head's MLP
+    # runs on those centres. 0: the plain PointNet on every point (version 3). The plain one
+    # sees the shape only through one max-pool over per-point features, so the wheel arches,
+    # the bumper and the arm's mount, which tell the front from the back, blur together.
+    roi_groups: int = 0
+    roi_group_k: int = 16
+    roi_group_mlp: tuple[int, ...] = (32, 64)
     # "product": the second stage's probability times the first stage's score; "roi": the
     # second stage's alone. Measured on the validation set (seed 12000, 200 frames): AP@0.5
     # 0.940 against 0.939, robot-free frames fired on 0 of 33 against 5 (docs/model-card.md).
@@ -120,6 +128,9 @@ class VoteNetConfig:
             raise ValueError(f"roi_iters must be >= 1, got {self.roi_iters}")
         if self.roi_turns < 1:
             raise ValueError(f"roi_turns must be >= 1, got {self.roi_turns}")
+        if self.roi_groups < 0 or self.roi_group_k < 1:
+            raise ValueError(f"roi_groups must be >= 0 and roi_group_k >= 1, got "
+                             f"{self.roi_groups}, {self.roi_group_k}")
         if self.roi_score not in ("roi", "product"):
             raise ValueError(f"roi_score must be 'roi' or 'product', got {self.roi_score!r}")
 
@@ -386,12 +397,18 @@ class RoiHead(nn.Module):
     """A PointNet on each crop: robot logit, centre offset (box frame, m), heading correction.
 
     The heading correction is a vector (cos d, sin d) of the angle to add to the proposal's
-    yaw: a proposal facing backwards is corrected by d = pi, so flips are learnable.
+    yaw: a proposal facing backwards is corrected by d = pi, so flips are learnable. With
+    ``cfg.roi_groups`` the PointNet runs on local features of group centres (``group``).
     """
 
     def __init__(self, cfg: VoteNetConfig) -> None:
         super().__init__()
-        self.mlp = shared_mlp([ROI_IN, *cfg.roi_mlp], dim=1)
+        self.groups, self.group_k = cfg.roi_groups, cfg.roi_group_k
+        c_in = ROI_IN
+        if self.groups:
+            self.local = shared_mlp([ROI_IN, *cfg.roi_group_mlp], dim=2)
+            c_in = ROI_IN + cfg.roi_group_mlp[-1]
+        self.mlp = shared_mlp([c_in, *cfg.roi_mlp], dim=1)
         c = cfg.roi_mlp[-1]
         fc = [2 * c + 1, *cfg.roi_fc]  # max and mean pooled, log point count
         layers: list[nn.Module] = []
@@ -400,9 +417,24 @@ class RoiHead(nn.Module):
                        nn.ReLU(inplace=True)]
         self.fc = nn.Sequential(*layers, nn.Linear(fc[-1], 1 + 3 + 2))
 
+    def group(self, feats: torch.Tensor) -> torch.Tensor:
+        """(R,ROI_IN,K) crops -> (R,ROI_IN+C,S): the first S = roi_groups points as centres
+        (the crop's points are drawn at random, so they are a uniform subset), each with its
+        own features and a max-pooled PointNet over its k nearest points (region xyz less the
+        centre's, and height)."""
+        R, _, K = feats.shape
+        S, k = min(self.groups, K), min(self.group_k, K)
+        centres = feats[:, :, :S]  # (R,ROI_IN,S)
+        d = torch.cdist(centres[:, :3].transpose(1, 2), feats[:, :3].transpose(1, 2))
+        idx = d.topk(k, dim=-1, largest=False).indices  # (R,S,k), the centre itself first
+        nb = feats.gather(2, idx.reshape(R, 1, S * k).expand(-1, ROI_IN, -1))
+        nb = nb.view(R, ROI_IN, S, k)
+        rel = torch.cat([nb[:, :3] - centres[:, :3, :, None], nb[:, 3:]], dim=1)
+        return torch.cat([centres, self.local(rel).max(-1).values], dim=1)
+
     def forward(self, feats: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
         """(R,ROI_IN,K), (R,) -> (R,6): logit, centre offset (3), (cos d, sin d)."""
-        f = self.mlp(feats)  # (R,C,K)
+        f = self.mlp(self.group(feats) if self.groups else feats)  # (R,C,K or S)
         g = torch.cat([f.max(-1).values, f.mean(-1),
                        torch.log1p(count.float())[:, None] / 10.0], dim=1)
         return self.fc(g)

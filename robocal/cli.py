@@ -577,6 +577,9 @@ def train_roi(
     lr: Annotated[float, typer.Option(help="Adam's learning rate.")] = 2e-3,
     batch_size: Annotated[int, typer.Option(min=2, help="Crops per step.")] = 128,
     threads: Annotated[int | None, typer.Option(min=1, help="Torch threads.")] = None,
+    groups: Annotated[int, typer.Option(
+        min=0, help="A new head's local-feature groups per crop (0: a plain PointNet, "
+                    "version 3; version 4: 64).")] = 0,
 ) -> None:
     """Train the detector's second stage on crops; writes the first stage plus the head."""
     for c in crops_dir:
@@ -591,7 +594,7 @@ def train_roi(
     from robocal.model.roi_train import train_roi as run
 
     rcfg = RoiTrainConfig(time_budget_min=time_budget, lr=lr, batch_size=batch_size,
-                          threads=threads)
+                          threads=threads, roi_groups=groups)
     with _refused(ValueError):  # no crops in the files
         best = run(crops_dir, checkpoint or DEFAULT_WEIGHTS, out, rcfg, log=typer.echo)
     typer.echo(f"best: {best}")

@@ -250,6 +250,34 @@ def _head_inputs(r: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     return feats, torch.randint(0, 2000, (r,), generator=g)
 
 
+def test_grouped_head_groups_match_a_brute_force_reference() -> None:
+    """RoiHead.group: the first S crop points are centres; each takes its k nearest crop
+    points (by region xyz), their xyz less the centre's and their height, through the local
+    PointNet, max-pooled; the centre's own features come first."""
+    torch.manual_seed(0)
+    cfg = replace(SMALL_HEAD, roi_groups=6, roi_group_k=5, roi_group_mlp=(8, 12))
+    head = RoiHead(cfg).eval()
+    feats = torch.rand(3, ROI_IN, 32, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    with torch.no_grad():
+        got = head.group(feats)
+        assert got.shape == (3, ROI_IN + 12, 6)
+        for r in range(3):
+            f = feats[r].numpy()  # (ROI_IN,K)
+            for s_ in range(6):
+                d = np.linalg.norm(f[:3] - f[:3, s_:s_ + 1], axis=0)
+                nn_ = np.argsort(d)[:5]
+                rel = np.concatenate([f[:3, nn_] - f[:3, s_:s_ + 1], f[3:, nn_]])
+                local = head.local(torch.from_numpy(rel)[None, :, None, :]).amax(-1)[0, :, 0]
+                torch.testing.assert_close(got[r, :ROI_IN, s_], feats[r, :, s_])
+                torch.testing.assert_close(got[r, ROI_IN:, s_], local, rtol=1e-5, atol=1e-6)
+    # A crop of fewer points than groups or k uses what it has; the head runs end to end.
+    small = replace(cfg, roi_groups=64, roi_group_k=50)
+    out = RoiHead(small).eval()(feats, torch.full((3,), 32))
+    assert out.shape == (3, 6) and torch.isfinite(out).all()
+    with pytest.raises(ValueError, match="roi_groups"):
+        get_config("cpu", roi=True, roi_groups=-1)
+
+
 def test_roi_loss_terms_and_gradients() -> None:
     torch.manual_seed(0)
     head = RoiHead(SMALL_HEAD).train()
@@ -325,6 +353,9 @@ def test_config_round_trips_the_roi_fields() -> None:
         roi_fc=(64,),
         roi_score="product",
         roi_turns=4,
+        roi_groups=32,
+        roi_group_k=8,
+        roi_group_mlp=(16, 24),
     )
     assert VoteNetConfig.from_dict(cfg.to_dict()) == cfg
     assert VoteNetConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg  # lists
@@ -591,6 +622,26 @@ def test_train_roi_without_validation_crops(roi_run: RoiRun, tmp_path: Path) -> 
 def _train_quickly(crops: Path, first: Path, out: Path) -> Path:
     rcfg = RoiTrainConfig(time_budget_min=0.05, max_epochs=1, batch_size=16)
     return train_roi([crops], first, out, rcfg, log=lambda _: None)
+
+
+def test_train_roi_grouped_head_trains_loads_and_keeps_its_shape(
+    roi_run: RoiRun, tmp_path: Path
+) -> None:
+    """A new head takes RoiTrainConfig.roi_groups; training on from a checkpoint with a head
+    keeps that head's shape whatever roi_groups says."""
+    rcfg = RoiTrainConfig(time_budget_min=0.05, max_epochs=1, batch_size=16, roi_groups=8)
+    best = train_roi(roi_run.crops, roi_run.first, tmp_path / "g", rcfg, log=lambda _: None)
+    model, ckpt = load_checkpoint(best)  # strict
+    assert model.cfg.roi_groups == 8 and any(k.startswith("roi.local.") for k in ckpt["model"])
+    again = train_roi(roi_run.crops, best, tmp_path / "g2", replace(rcfg, roi_groups=0),
+                      log=lambda _: None)
+    assert load_checkpoint(again)[0].cfg.roi_groups == 8
+    det = Detector.load(best)  # detects, and gives one answer for one cloud
+    xyz = synthetic_scene(np.random.default_rng(0), True, 3000)[0]
+    a, b = det.detect(xyz), det.detect(xyz)
+    assert [d.score for d in a] == [d.score for d in b]
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.box, y.box)
 
 
 def test_train_roi_ignores_build_crops_temporary_files(roi_run: RoiRun, tmp_path: Path) -> None:
