@@ -126,11 +126,26 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
     return model.eval(), ckpt
 
 
-def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
-    """Strip a training checkpoint to what inference needs (no optimiser state): to ship."""
+# Config fields that only change how inference runs the trained weights, so an export may set
+# them (chosen on validation after training): the second stage's heading hypotheses.
+INFERENCE_FIELDS = ("roi_turns",)
+
+
+def export_weights(checkpoint: str | Path, out: str | Path,
+                   inference: dict[str, Any] | None = None) -> Path:
+    """Strip a training checkpoint to what inference needs (no optimiser state): to ship.
+
+    inference: INFERENCE_FIELDS to set in the exported config (UsageError for others, or for
+    a second-stage field on weights without a second stage)."""
     ckpt = read_checkpoint(checkpoint)
     for k in TRAINING_ONLY_KEYS:
         ckpt.pop(k, None)
+    for k, v in (inference or {}).items():
+        if k not in INFERENCE_FIELDS:
+            raise UsageError(f"{k}: not an inference setting (one of {list(INFERENCE_FIELDS)})")
+        if k.startswith("roi_") and not ckpt["config"].get("roi"):
+            raise UsageError(f"{checkpoint}: no second stage, so {k} means nothing")
+        ckpt["config"] = VoteNetConfig.from_dict({**ckpt["config"], k: v}).to_dict()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_atomic(ckpt, out)

@@ -604,11 +604,15 @@ def train_roi(
 def export(
     checkpoint: Annotated[Path, typer.Argument(help="A training checkpoint (best.pt).")],
     out: Annotated[Path, typer.Argument(help="Where to write the inference-only weights.")],
+    roi_turns: Annotated[int | None, typer.Option(
+        min=1, help="Heading hypotheses per proposal in the second stage (version 4: 4; "
+                    "default: the checkpoint's).")] = None,
 ) -> None:
     """Strip a training checkpoint to inference weights (what model/weights/ ships)."""
     from robocal.model.checkpoint import export_weights  # UsageError for a bad checkpoint
 
-    path = export_weights(checkpoint, out)
+    inference = {} if roi_turns is None else {"roi_turns": roi_turns}
+    path = export_weights(checkpoint, out, inference)
     typer.echo(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")
 
 

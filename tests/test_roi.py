@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 import torch
 
-from robocal.model.checkpoint import load_checkpoint, read_checkpoint
+from robocal.errors import UsageError
+from robocal.model.checkpoint import export_weights, load_checkpoint, read_checkpoint
 from robocal.model.dataset import Dataset
 from robocal.model.detector import DEFAULT_WEIGHTS, Detector
 from robocal.model.pointops import region_select, region_select_naive
@@ -642,6 +643,27 @@ def test_train_roi_grouped_head_trains_loads_and_keeps_its_shape(
     assert [d.score for d in a] == [d.score for d in b]
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x.box, y.box)
+
+
+def test_export_sets_the_heading_hypotheses_and_refuses_what_it_cannot(
+    roi_run: RoiRun, tmp_path: Path
+) -> None:
+    from tests.test_cli import assert_usage_error, robocal
+
+    res = robocal("export", str(roi_run.best), str(tmp_path / "t4.pt"), "--roi-turns", "4")
+    assert res.returncode == 0, res.stderr
+    model, ckpt = load_checkpoint(tmp_path / "t4.pt")
+    assert model.cfg.roi_turns == 4
+    base = read_checkpoint(roi_run.best)
+    assert {**ckpt["config"], "roi_turns": 1} == base["config"]  # nothing else changed
+    for k, v in base["model"].items():
+        assert torch.equal(ckpt["model"][k], v), k
+    # A first stage alone has no hypotheses to set; nothing is written.
+    assert_usage_error(robocal("export", str(roi_run.first), str(tmp_path / "x.pt"),
+                               "--roi-turns", "4"), "no second stage")
+    assert not (tmp_path / "x.pt").exists()
+    with pytest.raises(UsageError, match="not an inference setting"):
+        export_weights(roi_run.best, tmp_path / "y.pt", {"roi_points": 64})
 
 
 def test_train_roi_ignores_build_crops_temporary_files(roi_run: RoiRun, tmp_path: Path) -> None:
