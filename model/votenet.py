@@ -406,7 +406,8 @@ class RoiHead(nn.Module):
         self.groups, self.group_k = cfg.roi_groups, cfg.roi_group_k
         c_in = ROI_IN
         if self.groups:
-            self.local = shared_mlp([ROI_IN, *cfg.roi_group_mlp], dim=2)
+            # over S*k points as one axis (Conv1d): the same MLP, faster here than Conv2d
+            self.local = shared_mlp([ROI_IN, *cfg.roi_group_mlp], dim=1)
             c_in = ROI_IN + cfg.roi_group_mlp[-1]
         self.mlp = shared_mlp([c_in, *cfg.roi_mlp], dim=1)
         c = cfg.roi_mlp[-1]
@@ -430,7 +431,8 @@ class RoiHead(nn.Module):
         nb = feats.gather(2, idx.reshape(R, 1, S * k).expand(-1, ROI_IN, -1))
         nb = nb.view(R, ROI_IN, S, k)
         rel = torch.cat([nb[:, :3] - centres[:, :3, :, None], nb[:, 3:]], dim=1)
-        return torch.cat([centres, self.local(rel).max(-1).values], dim=1)
+        local = self.local(rel.view(R, ROI_IN, S * k)).view(R, -1, S, k).max(-1).values
+        return torch.cat([centres, local], dim=1)
 
     def forward(self, feats: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
         """(R,ROI_IN,K), (R,) -> (R,6): logit, centre offset (3), (cos d, sin d)."""

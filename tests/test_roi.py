@@ -268,7 +268,7 @@ def test_grouped_head_groups_match_a_brute_force_reference() -> None:
                 d = np.linalg.norm(f[:3] - f[:3, s_:s_ + 1], axis=0)
                 nn_ = np.argsort(d)[:5]
                 rel = np.concatenate([f[:3, nn_] - f[:3, s_:s_ + 1], f[3:, nn_]])
-                local = head.local(torch.from_numpy(rel)[None, :, None, :]).amax(-1)[0, :, 0]
+                local = head.local(torch.from_numpy(rel)[None]).amax(-1)[0]
                 torch.testing.assert_close(got[r, :ROI_IN, s_], feats[r, :, s_])
                 torch.testing.assert_close(got[r, ROI_IN:, s_], local, rtol=1e-5, atol=1e-6)
     # A crop of fewer points than groups or k uses what it has; the head runs end to end.
