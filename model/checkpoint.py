@@ -145,7 +145,10 @@ def export_weights(checkpoint: str | Path, out: str | Path,
             raise UsageError(f"{k}: not an inference setting (one of {list(INFERENCE_FIELDS)})")
         if k.startswith("roi_") and not ckpt["config"].get("roi"):
             raise UsageError(f"{checkpoint}: no second stage, so {k} means nothing")
-        ckpt["config"] = VoteNetConfig.from_dict({**ckpt["config"], k: v}).to_dict()
+        try:
+            ckpt["config"] = VoteNetConfig.from_dict({**ckpt["config"], k: v}).to_dict()
+        except ValueError as e:
+            raise UsageError(f"{k}: {e}") from e
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_atomic(ckpt, out)

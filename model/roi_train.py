@@ -53,7 +53,7 @@ class CropConfig:
     # A jittered box given any heading (uniform). The first stage's proposals on truncated,
     # far or occluded robots are often 30-150 degrees off (held-out synthetic and composite
     # frames), outside what 12-degree jitter and flips teach the head to correct. 0 in
-    # version 3's crops; version 4's recipe uses 0.25.
+    # version 3's crops; version 4's recipe uses 0.3.
     any_yaw_prob: float = 0.0
     seed: int = 0
 
@@ -114,7 +114,12 @@ def build_crops(data: Sequence[str | Path], checkpoint: str | Path | None, out_d
         key = _key(root)
         path = out_dir / f"{root.name}-{key:08x}.npz"
         files.append(path)
-        if path.exists():
+        if path.exists():  # a rerun goes on, with the same settings only
+            with np.load(path) as z:
+                had = json.loads(str(z["crop_config"]))
+            if had != asdict(ccfg):
+                raise ValueError(f"{path} holds crops made with other settings ({had}); "
+                                 "choose a new --out")
             continue
         ds = Dataset(root)
         frames = usable_indices(ds)
@@ -223,7 +228,16 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
     data = load_crops(files)
     base = read_checkpoint(checkpoint)
     cfg = VoteNetConfig.from_dict(base["config"])
+    if cfg.roi and cfg.roi_groups != rcfg.roi_groups:
+        log(f"{checkpoint} has a head with roi_groups {cfg.roi_groups}: training goes on with "
+            f"it (roi_groups {rcfg.roi_groups} ignored)")
     cfg = cfg if cfg.roi else replace(cfg, roi=True, roi_groups=rcfg.roi_groups)
+    # Point dropout keeps the first keep_min * K slots of a crop and repeats them; centres
+    # beyond those would be repeats in training and not at inference.
+    if cfg.roi_groups > rcfg.keep_min * cfg.roi_points:
+        raise ValueError(f"roi_groups {cfg.roi_groups} > keep_min * roi_points "
+                         f"({rcfg.keep_min} * {cfg.roi_points}): training's centres would "
+                         "repeat")
     model = VoteNet(cfg)
     # The head may be new (a first stage alone) or go on training (a checkpoint with one);
     # everything else must match the first stage exactly.

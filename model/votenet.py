@@ -111,10 +111,10 @@ class VoteNetConfig:
     roi_score: str = "product"
     roi_iters: int = 1  # passes of the head, each on the crops of the last one's boxes
     # Heading hypotheses per proposal: the head judges crops at yaw + 2 pi k / roi_turns; the
-    # corrected boxes that agree with the most probable one are averaged (fuse_turns), and
-    # the probabilities averaged for the score. A head trained on crops with any
-    # heading (roi_train.CropConfig.any_yaw_prob) then corrects a proposal that is 90
-    # degrees off from the hypothesis that is nearly right. 1: version 3's single crop.
+    # largest group of corrected boxes that agree is averaged (fuse_turns), and the
+    # probabilities averaged for the score. A head trained on crops with any heading
+    # (roi_train.CropConfig.any_yaw_prob) then corrects a proposal that is 90 degrees off
+    # from the hypotheses that are nearly right. 1: version 3's single crop.
     roi_turns: int = 1
 
     def __post_init__(self) -> None:
@@ -128,9 +128,10 @@ class VoteNetConfig:
             raise ValueError(f"roi_iters must be >= 1, got {self.roi_iters}")
         if self.roi_turns < 1:
             raise ValueError(f"roi_turns must be >= 1, got {self.roi_turns}")
-        if self.roi_groups < 0 or self.roi_group_k < 1:
-            raise ValueError(f"roi_groups must be >= 0 and roi_group_k >= 1, got "
-                             f"{self.roi_groups}, {self.roi_group_k}")
+        if self.roi_groups < 0 or self.roi_group_k < 1 or not self.roi_group_mlp:
+            raise ValueError(f"roi_groups must be >= 0, roi_group_k >= 1 and roi_group_mlp "
+                             f"non-empty, got {self.roi_groups}, {self.roi_group_k}, "
+                             f"{self.roi_group_mlp}")
         if self.roi_score not in ("roi", "product"):
             raise ValueError(f"roi_score must be 'roi' or 'product', got {self.roi_score!r}")
 
@@ -426,8 +427,10 @@ class RoiHead(nn.Module):
         R, _, K = feats.shape
         S, k = min(self.groups, K), min(self.group_k, K)
         centres = feats[:, :, :S]  # (R,ROI_IN,S)
-        d = torch.cdist(centres[:, :3].transpose(1, 2), feats[:, :3].transpose(1, 2))
-        idx = d.topk(k, dim=-1, largest=False).indices  # (R,S,k), the centre itself first
+        # exact distances (not the matmul form), so that CPU and CUDA order neighbours alike
+        d = torch.cdist(centres[:, :3].transpose(1, 2), feats[:, :3].transpose(1, 2),
+                        compute_mode="donot_use_mm_for_euclid_dist")
+        idx = d.topk(k, dim=-1, largest=False).indices  # (R,S,k)
         nb = feats.gather(2, idx.reshape(R, 1, S * k).expand(-1, ROI_IN, -1))
         nb = nb.view(R, ROI_IN, S, k)
         rel = torch.cat([nb[:, :3] - centres[:, :3, :, None], nb[:, 3:]], dim=1)
@@ -452,31 +455,40 @@ def roi_apply(boxes: torch.Tensor, roi_out: torch.Tensor) -> torch.Tensor:
 
 def turned(boxes: torch.Tensor, turns: int) -> torch.Tensor:
     """(M,7) boxes -> (M*turns,7): each box at yaw + 2 pi k / turns, k = 0..turns-1 (box m's
-    hypotheses are rows m*turns .. m*turns+turns-1)."""
-    k = torch.arange(turns, device=boxes.device, dtype=boxes.dtype) * (2 * math.pi / turns)
+    hypotheses are rows m*turns .. m*turns+turns-1); k = 0 is the box itself, untouched."""
+    if turns == 1:
+        return boxes
+    k = torch.arange(1, turns, device=boxes.device, dtype=boxes.dtype) * (2 * math.pi / turns)
     out = boxes[:, None].repeat(1, turns, 1)
-    yaw = torch.remainder(out[..., 6] + k + math.pi, 2 * math.pi) - math.pi
-    return torch.cat([out[..., :6], yaw[..., None]], dim=-1).reshape(-1, 7)
+    out[:, 1:, 6] = torch.remainder(out[:, 1:, 6] + k + math.pi, 2 * math.pi) - math.pi
+    return out.reshape(-1, 7)
 
 
 def fuse_turns(boxes: torch.Tensor, p: torch.Tensor, agree_deg: float = 45.0) -> torch.Tensor:
-    """(M,T,7) one proposal's refined hypotheses, (M,T) their probabilities -> (M,7).
+    """(M,T,7) each proposal's refined hypotheses, (M,T) their probabilities -> (M,7).
 
-    The consensus of the hypotheses that agree with the most probable one (headings within
-    ``agree_deg`` of its): centre and size averaged and the heading the vector mean, weighted
-    by p (floored at 1e-6, so that rejected hypotheses are still defined). A hypothesis the
-    head could not correct (its heading elsewhere) does not pull the others.
+    The consensus of the largest group of hypotheses that agree: each hypothesis's support is
+    the summed p of those whose headings lie within ``agree_deg`` of its; the best supported
+    one (ties: the more probable) and those agreeing with it are averaged, the centre weighted
+    by p and the heading as the p-weighted vector mean, wrapped to [-pi, pi). The size is the
+    proposal's (every hypothesis keeps it). The head's probability does not say whether its
+    heading correction is right (its labels are by centre distance alone), so agreement, not
+    the single most probable hypothesis, decides. p is floored at 1e-6 so that the weights
+    never sum to 0.
     """
     w = p.clamp(min=1e-6)
-    best = w.argmax(-1, keepdim=True)  # (M,1)
     yaw = boxes[..., 6]
-    d = yaw - yaw.gather(-1, best)
-    agree = torch.cos(d) >= math.cos(math.radians(agree_deg))  # (M,T), the best included
-    w = torch.where(agree, w, torch.zeros_like(w))
+    agree = torch.cos(yaw[..., :, None] - yaw[..., None, :]) >= math.cos(math.radians(agree_deg))
+    support = (agree * w[..., None, :]).sum(-1)  # (M,T): p agreeing with each hypothesis
+    # the best supported, ties to the more probable (support differences below 1e-6 are ties)
+    seed = (torch.round(support * 1e6) + w).argmax(-1)  # (M,)
+    members = agree.gather(1, seed[:, None, None].expand(-1, 1, agree.shape[-1]))[:, 0]
+    w = torch.where(members, w, torch.zeros_like(w))
     w = w / w.sum(-1, keepdim=True)
-    mean = (w[..., None] * boxes[..., :6]).sum(1)  # (M,6)
-    yaw = torch.atan2((w * torch.sin(yaw)).sum(1), (w * torch.cos(yaw)).sum(1))
-    return torch.cat([mean, yaw[:, None]], dim=-1)
+    centre = (w[..., None] * boxes[..., :3]).sum(1)  # (M,3)
+    mean_yaw = torch.atan2((w * torch.sin(yaw)).sum(1), (w * torch.cos(yaw)).sum(1))
+    mean_yaw = torch.remainder(mean_yaw + math.pi, 2 * math.pi) - math.pi
+    return torch.cat([centre, boxes[:, 0, 3:6], mean_yaw[:, None]], dim=-1)
 
 
 def roi_targets(boxes: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -539,7 +539,7 @@ def crops(
         min=0, help="Jittered true boxes per robot per pass.")] = 2,
     any_yaw: Annotated[float, typer.Option(
         min=0.0, max=1.0, help="Share of the jittered boxes given any heading (version 3: 0; "
-                               "version 4: 0.25).")] = 0.0,
+                               "version 4: 0.3).")] = 0.0,
 ) -> None:
     """Crop every frame's first-stage proposals (and jittered true boxes) for train-roi."""
     for d in data:
@@ -560,8 +560,9 @@ def crops(
     with Progress() as bar:
         task = bar.add_task("cropping", total=total)
         ccfg = CropConfig(seed=seed, jitter_boxes=jitter_boxes, any_yaw_prob=any_yaw)
-        files = build_crops(data, checkpoint, out, passes=n_pass, ccfg=ccfg,
-                            progress=lambda n: bar.advance(task, n))
+        with _refused(ValueError):  # an existing crops file made with other settings
+            files = build_crops(data, checkpoint, out, passes=n_pass, ccfg=ccfg,
+                                progress=lambda n: bar.advance(task, n))
     for f in files:
         typer.echo(str(f))
 

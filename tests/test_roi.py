@@ -425,7 +425,7 @@ def test_refine_equals_the_head_on_whole_cloud_crops() -> None:
             xyz, floor, boxes[None], SMALL_HEAD, torch.Generator().manual_seed(5)
         )
         out = model.roi(feats[0], count[0])
-    torch.testing.assert_close(got[0], roi_apply(boxes, out))
+    assert torch.equal(got[0], roi_apply(boxes, out))  # version 3's path, bit for bit
     torch.testing.assert_close(got[1], torch.sigmoid(out[:, 0]) * scores)  # "product"
 
 
@@ -441,26 +441,31 @@ def test_turned_gives_each_box_its_headings_in_order() -> None:
             torch.testing.assert_close(row[:6], boxes[m, :6])
             want = _wrap(float(boxes[m, 6]) + k * math.pi / 2)
             assert abs(_wrap(float(row[6]) - want)) < 1e-6 and -math.pi <= float(row[6]) < math.pi
-    torch.testing.assert_close(turned(boxes, 1), boxes)
+    assert torch.equal(turned(boxes, 1), boxes) and torch.equal(hyp[::4], boxes)  # k = 0 as is
 
 
 def _fuse_reference(boxes: np.ndarray, p: np.ndarray, agree_deg: float = 45.0) -> np.ndarray:
-    """One proposal at a time: the hypotheses within agree_deg of the most probable one,
-    weighted means, the heading as the angle of the weighted sum of unit vectors."""
+    """One proposal at a time, in loops: each hypothesis's support (the p of those within
+    agree_deg of it), the best supported (ties: the more probable), the weighted means of it
+    and those that agree with it; the size is the first hypothesis's."""
     out = []
     for b, w in zip(boxes, np.maximum(p, 1e-6), strict=True):
-        k = int(np.argmax(w))
-        keep = np.abs(_wrap(b[:, 6] - b[k, 6])) <= np.radians(agree_deg) + 1e-12
-        w = np.where(keep, w, 0.0)
-        w = w / w.sum()
-        yaw = math.atan2(float(np.sum(w * np.sin(b[:, 6]))), float(np.sum(w * np.cos(b[:, 6]))))
-        out.append([*(w[:, None] * b[:, :6]).sum(0), yaw])
+        T = len(b)
+        near = [[abs(_wrap(b[i, 6] - b[j, 6])) <= np.radians(agree_deg) + 1e-9 for j in range(T)]
+                for i in range(T)]
+        support = [sum(w[j] for j in range(T) if near[i][j]) for i in range(T)]
+        seed = max(range(T), key=lambda i: (round(support[i], 6), w[i]))
+        keep = np.array(near[seed])
+        ww = np.where(keep, w, 0.0) / np.sum(w[keep])
+        yaw = math.atan2(float(np.sum(ww * np.sin(b[:, 6]))), float(np.sum(ww * np.cos(b[:, 6]))))
+        out.append([*(ww[:, None] * b[:, :3]).sum(0), *b[0, 3:6], _wrap(yaw)])
     return np.array(out)
 
 
 def test_fuse_turns_matches_a_reference_and_its_limits() -> None:
     rng = np.random.default_rng(3)
     boxes = rng.normal(0, 1, (50, 4, 7))
+    boxes[:, :, 3:6] = boxes[:, :1, 3:6]  # hypotheses of one proposal share its size
     boxes[..., 6] = rng.uniform(-np.pi, np.pi, (50, 4))
     boxes[::2, :, 6] = boxes[::2, :1, 6] + rng.normal(0, 0.3, (25, 4))  # half mostly agree
     p = rng.uniform(0, 1, (50, 4))
@@ -468,24 +473,77 @@ def test_fuse_turns_matches_a_reference_and_its_limits() -> None:
     want = _fuse_reference(boxes, p)
     np.testing.assert_allclose(got[:, :6], want[:, :6], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(_wrap(got[:, 6] - want[:, 6]), 0, atol=1e-9)
+    assert np.all((got[:, 6] >= -np.pi) & (got[:, 6] < np.pi))
     # Headings either side of +-pi average to pi, not to 0 (vectors, not angles).
     wrap = np.zeros((1, 2, 7))
     wrap[0, :, 6] = [math.pi - 0.1, -math.pi + 0.1]
     yaw = float(fuse_turns(torch.tensor(wrap), torch.ones(1, 2, dtype=torch.float64))[0, 6])
     assert abs(_wrap(yaw - math.pi)) < 1e-9
-    # A hypothesis pointing elsewhere does not pull the consensus, however probable.
-    three = np.zeros((1, 3, 7))
-    three[0, :, 0] = [1.0, 1.2, 9.0]
-    three[0, :, 6] = [0.1, 0.2, 2.5]
-    got = fuse_turns(torch.tensor(three), torch.tensor([[0.9, 0.8, 0.85]], dtype=torch.float64))
-    np.testing.assert_allclose(got[0, 0].item(), (0.9 * 1.0 + 0.8 * 1.2) / 1.7, rtol=1e-12)
-    # A hypothesis the head is sure of dominates the ones that agree with it.
-    sure = torch.tensor([[1.0, 1e-9, 1e-9, 1e-9]], dtype=torch.float64)
-    np.testing.assert_allclose(fuse_turns(torch.tensor(boxes[:1]), sure)[0].numpy(),
-                               boxes[0, 0], atol=1e-5)
+    # Three that agree outvote one elsewhere, even when that one is the most probable, and
+    # the outlier does not pull them.
+    four = np.zeros((1, 4, 7))
+    four[0, :, 0] = [1.0, 1.2, 1.1, 9.0]
+    four[0, :, 6] = [0.1, 0.2, 0.0, 2.5]
+    p4 = torch.tensor([[0.96, 0.97, 0.96, 0.99]], dtype=torch.float64)
+    got = fuse_turns(torch.tensor(four), p4)[0].numpy()
+    np.testing.assert_allclose(got[0], (0.96 * 1.0 + 0.97 * 1.2 + 0.96 * 1.1) / 2.89, rtol=1e-12)
+    assert abs(got[6] - 0.1) < 0.05
+    # Saturated probabilities (all exactly 1): agreement still decides.
+    four[0, 0, 6] = 2.6  # now 0, 1 and 3 agree (about 2.55) and 2 stands alone
+    four[0, 1, 6] = 2.55
+    got = fuse_turns(torch.tensor(four), torch.ones(1, 4, dtype=torch.float64))[0].numpy()
+    assert abs(got[6] - 2.55) < 0.06 and abs(got[0] - (1.0 + 1.2 + 9.0) / 3) < 1e-9
     # Every hypothesis rejected: still defined and finite.
     zero = fuse_turns(torch.tensor(boxes[:2]), torch.zeros(2, 4, dtype=torch.float64))
     assert torch.isfinite(zero).all()
+
+
+class _KnowingHead(torch.nn.Module):
+    """A stand-in head for refine's logic: it knows the true heading and corrects a
+    hypothesis within 100 degrees of it exactly, and sends one further off elsewhere with a
+    higher probability (what an untrained corner of a real head may do)."""
+
+    def __init__(self, hyp: torch.Tensor, truth_yaw: float) -> None:
+        super().__init__()
+        self.hyp, self.truth = hyp, truth_yaw
+
+    def forward(self, feats: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+        d = torch.remainder(self.truth - self.hyp[:, 6] + math.pi, 2 * math.pi) - math.pi
+        good = d.abs() < math.radians(100)
+        corr = torch.where(good, d, torch.full_like(d, 1.0))
+        logit = torch.where(good, torch.full_like(d, 2.0), torch.full_like(d, 4.0))
+        out = torch.zeros(len(d), 6)
+        out[:, 0], out[:, 4], out[:, 5] = logit, torch.cos(corr), torch.sin(corr)
+        return out
+
+
+@pytest.mark.parametrize("off_deg", [0.0, 90.0, 135.0, 180.0, -100.0])
+def test_refine_with_turns_corrects_a_proposal_far_off_in_heading(off_deg: float) -> None:
+    """With four hypotheses, a proposal 90, 135 or 180 degrees off comes out at the true
+    heading when the head corrects those hypotheses near the truth, however sure it is of
+    the others; with one (version 3) it cannot."""
+    cfg = replace(SMALL_HEAD, roi_turns=4)
+    model = VoteNet(cfg).eval()
+    xyz, floor, _, _ = _refine_inputs(0)
+    truth = 0.7
+    boxes = torch.tensor([[0.0, 0.0, 0.6, 1.3, 0.7, 1.2, truth + math.radians(off_deg)]])
+    model.roi = _KnowingHead(turned(boxes, 4), truth)
+    got, _ = model.refine(xyz, floor, boxes, torch.ones(1))
+    assert abs(_wrap(float(got[0, 6]) - truth)) < 1e-5, got
+    if abs(off_deg) >= 135:  # one hypothesis, out of the head's reach: stays wrong
+        single = VoteNet(replace(SMALL_HEAD, roi_turns=1)).eval()
+        single.roi = _KnowingHead(boxes, truth)
+        got1, _ = single.refine(xyz, floor, boxes, torch.ones(1))
+        assert abs(_wrap(float(got1[0, 6]) - truth)) > 0.5
+
+
+def test_train_roi_refuses_centres_its_dropout_would_repeat(
+    roi_run: RoiRun, tmp_path: Path
+) -> None:
+    K = read_checkpoint(roi_run.first)["config"]["roi_points"]
+    rcfg = RoiTrainConfig(time_budget_min=0.05, max_epochs=1, roi_groups=K, keep_min=0.5)
+    with pytest.raises(ValueError, match="repeat"):
+        train_roi(roi_run.crops, roi_run.first, tmp_path / "r", rcfg, log=lambda _: None)
 
 
 def test_refine_with_turns_is_the_fused_head_on_turned_crops() -> None:
@@ -505,7 +563,7 @@ def test_refine_with_turns_is_the_fused_head_on_turned_crops() -> None:
         want = fuse_turns(roi_apply(hyp, out).view(5, 4, 7), p)
     torch.testing.assert_close(got[0], want)
     torch.testing.assert_close(got[1], p.mean(-1) * scores)
-    assert got[0].shape == (5, 7) and torch.all(got[0][:, 6].abs() <= math.pi)
+    assert got[0].shape == (5, 7) and torch.all(got[0][:, 6].abs() <= math.pi + 1e-6)
 
 
 def test_refine_with_every_box_far_from_the_cloud() -> None:
@@ -576,6 +634,11 @@ def test_build_crops_labels_and_keeps_an_existing_file(roi_run: RoiRun) -> None:
     mtime = roi_run.crops[0].stat().st_mtime_ns
     again = build_crops([roi_run.data], roi_run.first, roi_run.crops[0].parent, ccfg=CCFG)
     assert again == roi_run.crops and roi_run.crops[0].stat().st_mtime_ns == mtime
+    # ... but never one made with other settings: it would pass for what was asked.
+    with pytest.raises(ValueError, match="other settings"):
+        build_crops([roi_run.data], roi_run.first, roi_run.crops[0].parent,
+                    ccfg=replace(CCFG, any_yaw_prob=0.3))
+    assert roi_run.crops[0].stat().st_mtime_ns == mtime
 
 
 def test_train_roi_writes_loadable_checkpoints_with_a_frozen_first_stage(roi_run: RoiRun) -> None:
