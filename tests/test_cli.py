@@ -82,6 +82,9 @@ def taken_port() -> Iterator[int]:
     (["demo", "--checkpoint", "missing.pt"], ["missing.pt"]),
     (["crops", "missing", "--out", "OUT"], ["missing", "no such directory"]),
     (["train-roi", "missing", "--out", "OUT"], ["crops missing"]),
+    (["crops", "missing", "--out", "OUT", "--any-yaw", "1.5"], ["--any-yaw", "less than"]),
+    (["train-roi", "missing", "--out", "OUT", "--groups", "-1"], ["--groups", "greater"]),
+    (["export", "missing.pt", "OUT", "--roi-turns", "0"], ["--roi-turns", "greater"]),
 ])
 def test_a_mistake_is_one_line_and_exit_2(args: list[str], words: list[str],
                                            tmp_path: Path) -> None:
