@@ -131,15 +131,49 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
 INFERENCE_FIELDS = ("roi_turns",)
 
 
+# The second stage's shape and crop: a head stacked after another (``then``) must share them.
+_SHARED_ROI_FIELDS = ("roi_points", "roi_margin_xy", "roi_margin_below", "roi_margin_top",
+                      "roi_mlp", "roi_fc", "roi_group_k", "roi_group_mlp")
+
+
+def _stack_head(ckpt: dict[str, Any], path: str | Path, then: str | Path) -> None:
+    """Put ``then``'s head after ``ckpt``'s as its second head (cfg.roi2), in place. Both must
+    be second stages on the same first stage (every other tensor equal), with one crop and
+    head shape (_SHARED_ROI_FIELDS) and no second head yet."""
+    other = read_checkpoint(then)
+    a, b = ckpt["config"], other["config"]
+    if not (a.get("roi") and b.get("roi")):
+        raise UsageError(f"{path if not a.get('roi') else then}: no second stage to stack")
+    if a.get("roi2") or b.get("roi2"):
+        raise UsageError(f"{path if a.get('roi2') else then}: already has a second head")
+    diff = [k for k in _SHARED_ROI_FIELDS if getattr(VoteNetConfig.from_dict(a), k)
+            != getattr(VoteNetConfig.from_dict(b), k)]
+    first_a = {k: v for k, v in ckpt["model"].items() if not k.startswith("roi.")}
+    first_b = {k: v for k, v in other["model"].items() if not k.startswith("roi.")}
+    if diff or first_a.keys() != first_b.keys() or any(
+            not torch.equal(v, first_b[k]) for k, v in first_a.items()):
+        why = f"their heads differ in {diff}" if diff else "their first stages differ"
+        raise UsageError(f"{then} cannot follow {path}: {why}")
+    ckpt["model"] = {**ckpt["model"], **{"roi2." + k[4:]: v for k, v in other["model"].items()
+                                         if k.startswith("roi.")}}
+    ckpt["config"] = {**a, "roi2": True, "roi2_groups": b.get("roi_groups", 0)}
+    ckpt["meta"] = {**ckpt.get("meta", {}), "roi2": {"from": str(then),
+                                                     **other.get("meta", {}).get("roi", {})}}
+
+
 def export_weights(checkpoint: str | Path, out: str | Path,
-                   inference: dict[str, Any] | None = None) -> Path:
+                   inference: dict[str, Any] | None = None,
+                   then: str | Path | None = None) -> Path:
     """Strip a training checkpoint to what inference needs (no optimiser state): to ship.
 
     inference: INFERENCE_FIELDS to set in the exported config (UsageError for others, or for
-    a second-stage field on weights without a second stage)."""
+    a second-stage field on weights without a second stage). then: a checkpoint whose head
+    becomes the second head (_stack_head)."""
     ckpt = read_checkpoint(checkpoint)
     for k in TRAINING_ONLY_KEYS:
         ckpt.pop(k, None)
+    if then is not None:
+        _stack_head(ckpt, checkpoint, then)
     for k, v in (inference or {}).items():
         if k not in INFERENCE_FIELDS:
             raise UsageError(f"{k}: not an inference setting (one of {list(INFERENCE_FIELDS)})")

@@ -105,6 +105,14 @@ class VoteNetConfig:
     roi_groups: int = 0
     roi_group_k: int = 16
     roi_group_mlp: tuple[int, ...] = (32, 64)
+    # A second head after the first (a cascade, as Cascade R-CNN's stages): it crops again
+    # around the first head's corrected boxes and corrects them once more, and its
+    # probability multiplies the score. The first head is trained on crops with any heading
+    # (it undoes gross errors), the second on small jitter and flips (it is the more precise
+    # where the box is nearly right). Its shape is the first's but for roi2_groups. Off
+    # before version 4; `robocal export A --then B` stacks B's head after A's.
+    roi2: bool = False
+    roi2_groups: int = 0
     # "product": the second stage's probability times the first stage's score; "roi": the
     # second stage's alone. Measured on the validation set (seed 12000, 200 frames): AP@0.5
     # 0.940 against 0.939, robot-free frames fired on 0 of 33 against 5 (docs/model-card.md).
@@ -132,6 +140,10 @@ class VoteNetConfig:
             raise ValueError(f"roi_groups must be >= 0, roi_group_k >= 1 and roi_group_mlp "
                              f"non-empty, got {self.roi_groups}, {self.roi_group_k}, "
                              f"{self.roi_group_mlp}")
+        if self.roi2 and not self.roi:
+            raise ValueError("roi2 (a second head) needs roi (the first)")
+        if self.roi2_groups < 0:
+            raise ValueError(f"roi2_groups must be >= 0, got {self.roi2_groups}")
         if self.roi_score not in ("roi", "product"):
             raise ValueError(f"roi_score must be 'roi' or 'product', got {self.roi_score!r}")
 
@@ -511,6 +523,7 @@ class VoteNet(nn.Module):
         self.voting = Voting(cfg.seed_dim)
         self.proposals = Proposals(cfg)
         self.roi = RoiHead(cfg) if cfg.roi else None
+        self.roi2 = RoiHead(replace(cfg, roi_groups=cfg.roi2_groups)) if cfg.roi2 else None
         self.register_buffer("anchor", torch.tensor(cfg.anchor_size, dtype=torch.float32))
 
     def forward(self, xyz: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -535,7 +548,9 @@ class VoteNet(nn.Module):
                scores: torch.Tensor, generator: torch.Generator | None = None
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """The second stage on one cloud: (1,N,3) the whole cloud, (1,) its floor, (M,7)
-        proposals and (M,) their scores -> (M,7) refined boxes and (M,) scores."""
+        proposals and (M,) their scores -> (M,7) refined boxes and (M,) scores: the first
+        head (roi_iters passes, roi_turns hypotheses), then the second (roi2) if there is one,
+        the score the first stage's (roi_score "product") times each head's probability."""
         if self.roi is None:
             raise RuntimeError("this network has no second stage (cfg.roi is False)")
         # Each further pass crops again around the corrected boxes (a cascade with one head:
@@ -550,6 +565,11 @@ class VoteNet(nn.Module):
             refined = roi_apply(hyp, out)
             boxes = refined if T == 1 else fuse_turns(refined.view(M, T, 7), p)
         p = p.mean(-1)
+        if self.roi2 is not None:
+            feats, count = roi_crop(xyz, floor, boxes[None], self.cfg, generator)
+            out = self.roi2(feats[0], count[0])
+            boxes = roi_apply(boxes, out)
+            p = p * torch.sigmoid(out[:, 0])
         return boxes, p * scores if self.cfg.roi_score == "product" else p
 
     @torch.no_grad()

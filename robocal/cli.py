@@ -608,12 +608,15 @@ def export(
     roi_turns: Annotated[int | None, typer.Option(
         min=1, help="Heading hypotheses per proposal in the second stage (version 4: 4; "
                     "default: the checkpoint's).")] = None,
+    then: Annotated[Path | None, typer.Option(
+        help="A checkpoint on the same first stage whose head runs after this one's (a "
+             "cascade: version 4 is v4's head, then version 3's).")] = None,
 ) -> None:
     """Strip a training checkpoint to inference weights (what model/weights/ ships)."""
     from robocal.model.checkpoint import export_weights  # UsageError for a bad checkpoint
 
     inference = {} if roi_turns is None else {"roi_turns": roi_turns}
-    path = export_weights(checkpoint, out, inference)
+    path = export_weights(checkpoint, out, inference, then=then)
     typer.echo(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")
 
 

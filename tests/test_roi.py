@@ -337,8 +337,15 @@ def test_second_stage_is_optional_and_old_weights_load_strictly() -> None:
         model, ckpt = load_checkpoint(DEFAULT_WEIGHTS.with_name(f"husky_iiwa-{v}.pt"))
         assert model.roi is None and not model.cfg.roi, v
         assert not any(k.startswith("roi.") for k in ckpt["model"]), v
-    model, _ = load_checkpoint(DEFAULT_WEIGHTS)
-    assert isinstance(model.roi, RoiHead) and model.cfg.roi
+    model, _ = load_checkpoint(DEFAULT_WEIGHTS.with_name("husky_iiwa-v3.pt"))
+    assert isinstance(model.roi, RoiHead) and model.roi2 is None and not model.cfg.roi2
+    # The shipped ones (version 4): a grouped head, then version 3's as the second head.
+    model, ckpt = load_checkpoint(DEFAULT_WEIGHTS)
+    assert isinstance(model.roi, RoiHead) and model.cfg.roi and model.cfg.roi_groups > 0
+    assert isinstance(model.roi2, RoiHead) and model.cfg.roi2 and model.cfg.roi2_groups == 0
+    v3 = read_checkpoint(DEFAULT_WEIGHTS.with_name("husky_iiwa-v3.pt"))["model"]
+    for k, v in v3.items():  # version 3 inside: its first stage, and its head as roi2
+        assert torch.equal(ckpt["model"][k.replace("roi.", "roi2.", 1)], v), k
 
 
 def test_config_round_trips_the_roi_fields() -> None:
@@ -367,6 +374,10 @@ def test_config_round_trips_the_roi_fields() -> None:
         get_config("cpu", roi=True, roi_score="max")
     with pytest.raises(ValueError, match="roi_turns"):
         get_config("cpu", roi=True, roi_turns=0)
+    with pytest.raises(ValueError, match="roi2"):
+        get_config("cpu", roi2=True)
+    two = get_config("cpu", roi=True, roi2=True, roi2_groups=8)
+    assert VoteNetConfig.from_dict(json.loads(json.dumps(two.to_dict()))) == two
 
 
 def _refine_inputs(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -566,6 +577,27 @@ def test_refine_with_turns_is_the_fused_head_on_turned_crops() -> None:
     assert got[0].shape == (5, 7) and torch.all(got[0][:, 6].abs() <= math.pi + 1e-6)
 
 
+def test_refine_with_a_second_head_refines_the_first_heads_boxes() -> None:
+    """roi2: after the first head, a crop around its boxes, the second head's correction, and
+    the score times the second head's probability; the draws continue one generator."""
+    torch.manual_seed(4)
+    cfg = replace(SMALL_HEAD, roi_groups=8, roi_group_k=4, roi2=True)
+    model = VoteNet(cfg).eval()
+    assert isinstance(model.roi2, RoiHead) and model.roi2.groups == 0  # roi2_groups 0
+    xyz, floor, boxes, scores = _refine_inputs(4)
+    got = model.refine(xyz, floor, boxes, scores, torch.Generator().manual_seed(9))
+    g = torch.Generator().manual_seed(9)
+    with torch.no_grad():
+        feats, count = roi_crop(xyz, floor, boxes[None], cfg, g)
+        out1 = model.roi(feats[0], count[0])
+        b1 = roi_apply(boxes, out1)
+        feats, count = roi_crop(xyz, floor, b1[None], cfg, g)
+        out2 = model.roi2(feats[0], count[0])
+    assert torch.equal(got[0], roi_apply(b1, out2))
+    p1, p2 = torch.sigmoid(out1[:, 0]), torch.sigmoid(out2[:, 0])
+    torch.testing.assert_close(got[1], p1 * p2 * scores)
+
+
 def test_refine_with_every_box_far_from_the_cloud() -> None:
     torch.manual_seed(0)
     model = VoteNet(SMALL_HEAD).eval()
@@ -727,6 +759,44 @@ def test_export_sets_the_heading_hypotheses_and_refuses_what_it_cannot(
     assert not (tmp_path / "x.pt").exists()
     with pytest.raises(UsageError, match="not an inference setting"):
         export_weights(roi_run.best, tmp_path / "y.pt", {"roi_points": 64})
+
+
+def test_export_then_stacks_a_head_on_the_same_first_stage(
+    roi_run: RoiRun, tmp_path: Path
+) -> None:
+    from tests.test_cli import assert_usage_error, robocal
+
+    rcfg = RoiTrainConfig(time_budget_min=0.05, max_epochs=1, batch_size=16, roi_groups=8)
+    grouped = train_roi(roi_run.crops, roi_run.first, tmp_path / "g", rcfg, log=lambda _: None)
+    out = tmp_path / "cascade.pt"
+    res = robocal("export", str(grouped), str(out), "--then", str(roi_run.best))
+    assert res.returncode == 0, res.stderr
+    model, ckpt = load_checkpoint(out)  # strict
+    assert model.cfg.roi_groups == 8 and model.cfg.roi2 and model.cfg.roi2_groups == 0
+    a, b = read_checkpoint(grouped)["model"], read_checkpoint(roi_run.best)["model"]
+    for k, v in a.items():
+        assert torch.equal(ckpt["model"][k], v), k
+    for k, v in b.items():
+        if k.startswith("roi."):
+            assert torch.equal(ckpt["model"]["roi2." + k[4:]], v), k
+    assert ckpt["meta"]["roi2"]["from"] == str(roi_run.best)
+    det = Detector.load(out)
+    assert isinstance(det.detect(synthetic_scene(np.random.default_rng(1), True, 3000)[0]), list)
+    # Refused, nothing written: a first stage alone, a cascade already, another first stage.
+    for then, why in ((roi_run.first, "no second stage"), (out, "already has a second head")):
+        assert_usage_error(robocal("export", str(grouped), str(tmp_path / "x.pt"), "--then",
+                                   str(then)), why)
+    other = tmp_path / "other.pt"
+    write_random_checkpoint(other, seed=7)
+    with pytest.raises(UsageError, match="first stages differ|no second stage"):
+        export_weights(grouped, tmp_path / "x.pt", then=other)
+    shifted = read_checkpoint(roi_run.best)
+    k0 = next(k for k in shifted["model"] if not k.startswith("roi."))
+    shifted["model"][k0] = shifted["model"][k0] + 1
+    torch.save(shifted, tmp_path / "shifted.pt")
+    with pytest.raises(UsageError, match="first stages differ"):
+        export_weights(grouped, tmp_path / "x.pt", then=tmp_path / "shifted.pt")
+    assert not (tmp_path / "x.pt").exists()
 
 
 def test_train_roi_ignores_build_crops_temporary_files(roi_run: RoiRun, tmp_path: Path) -> None:
