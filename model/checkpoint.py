@@ -131,34 +131,48 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
 INFERENCE_FIELDS = ("roi_turns",)
 
 
-# The second stage's shape and crop: a head stacked after another (``then``) must share them.
-_SHARED_ROI_FIELDS = ("roi_points", "roi_margin_xy", "roi_margin_below", "roi_margin_top",
-                      "roi_mlp", "roi_fc", "roi_group_k", "roi_group_mlp")
+# Config fields a head stacked after another (``then``) may differ in: its own shape, and how
+# inference runs the first head (the cascade runs the second once, on the first's boxes, with
+# the first's proposals and score mode). Every other field, the profile and every first-stage
+# tensor must be the same: the crop, the floor, the points the head was trained on.
+_OWN_HEAD_FIELDS = ("roi_groups", "roi_proposals", "roi_score", "roi_turns", "roi_iters")
 
 
 def _stack_head(ckpt: dict[str, Any], path: str | Path, then: str | Path) -> None:
     """Put ``then``'s head after ``ckpt``'s as its second head (cfg.roi2), in place. Both must
-    be second stages on the same first stage (every other tensor equal), with one crop and
-    head shape (_SHARED_ROI_FIELDS) and no second head yet."""
+    be second stages on the same first stage with the same settings (_OWN_HEAD_FIELDS apart),
+    neither with a second head yet, and ``then`` not run with hypotheses or passes the
+    cascade would drop."""
+    if Path(then).resolve() == Path(path).resolve():
+        raise UsageError(f"--then {then}: the same checkpoint; its head would run twice")
     other = read_checkpoint(then)
-    a, b = ckpt["config"], other["config"]
-    if not (a.get("roi") and b.get("roi")):
-        raise UsageError(f"{path if not a.get('roi') else then}: no second stage to stack")
-    if a.get("roi2") or b.get("roi2"):
-        raise UsageError(f"{path if a.get('roi2') else then}: already has a second head")
-    diff = [k for k in _SHARED_ROI_FIELDS if getattr(VoteNetConfig.from_dict(a), k)
-            != getattr(VoteNetConfig.from_dict(b), k)]
+    try:
+        a, b = VoteNetConfig.from_dict(ckpt["config"]), VoteNetConfig.from_dict(other["config"])
+    except ValueError as e:
+        raise UsageError(f"{path} or {then}: {e}") from e
+    if not (a.roi and b.roi):
+        raise UsageError(f"{path if not a.roi else then}: no second stage to stack")
+    if a.roi2 or b.roi2:
+        raise UsageError(f"{path if a.roi2 else then}: already has a second head")
+    if b.roi_turns != 1 or b.roi_iters != 1:
+        raise UsageError(f"{then}: roi_turns {b.roi_turns}, roi_iters {b.roi_iters}; a second "
+                         "head runs once on one hypothesis (export it with --roi-turns 1)")
+    da, db = a.to_dict(), b.to_dict()
+    diff = [k for k in da if k not in _OWN_HEAD_FIELDS and da[k] != db.get(k)]
+    if ckpt.get("profile") != other.get("profile"):
+        diff.append("profile")
     first_a = {k: v for k, v in ckpt["model"].items() if not k.startswith("roi.")}
     first_b = {k: v for k, v in other["model"].items() if not k.startswith("roi.")}
     if diff or first_a.keys() != first_b.keys() or any(
             not torch.equal(v, first_b[k]) for k, v in first_a.items()):
-        why = f"their heads differ in {diff}" if diff else "their first stages differ"
+        why = f"their settings differ in {diff}" if diff else "their first stages differ"
         raise UsageError(f"{then} cannot follow {path}: {why}")
     ckpt["model"] = {**ckpt["model"], **{"roi2." + k[4:]: v for k, v in other["model"].items()
                                          if k.startswith("roi.")}}
-    ckpt["config"] = {**a, "roi2": True, "roi2_groups": b.get("roi_groups", 0)}
-    ckpt["meta"] = {**ckpt.get("meta", {}), "roi2": {"from": str(then),
-                                                     **other.get("meta", {}).get("roi", {})}}
+    ckpt["config"] = {**ckpt["config"], "roi2": True, "roi2_groups": b.roi_groups}
+    meta_b = other.get("meta", {})
+    ckpt["meta"] = {**ckpt.get("meta", {}), "roi2": {
+        **meta_b.get("roi", {}), "roi_saved_at": meta_b.get("roi_saved_at"), "from": str(then)}}
 
 
 def export_weights(checkpoint: str | Path, out: str | Path,

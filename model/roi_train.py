@@ -228,6 +228,9 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
     data = load_crops(files)
     base = read_checkpoint(checkpoint)
     cfg = VoteNetConfig.from_dict(base["config"])
+    if cfg.roi2:
+        raise ValueError(f"{checkpoint} is a cascade of two heads: train each head on its own "
+                         "and stack them with `robocal export A --then B`")
     if cfg.roi and cfg.roi_groups != rcfg.roi_groups:
         log(f"{checkpoint} has a head with roi_groups {cfg.roi_groups}: training goes on with "
             f"it (roi_groups {rcfg.roi_groups} ignored)")

@@ -606,11 +606,11 @@ def export(
     checkpoint: Annotated[Path, typer.Argument(help="A training checkpoint (best.pt).")],
     out: Annotated[Path, typer.Argument(help="Where to write the inference-only weights.")],
     roi_turns: Annotated[int | None, typer.Option(
-        min=1, help="Heading hypotheses per proposal in the second stage (version 4: 4; "
-                    "default: the checkpoint's).")] = None,
+        min=1, help="Heading hypotheses per proposal in the second stage (default: the "
+                    "checkpoint's; version 4 ships 1).")] = None,
     then: Annotated[Path | None, typer.Option(
-        help="A checkpoint on the same first stage whose head runs after this one's (a "
-             "cascade: version 4 is v4's head, then version 3's).")] = None,
+        help="A checkpoint on the same first stage whose head runs after this one's, once, "
+             "on its boxes (a cascade: version 4 is v4's head, then version 3's).")] = None,
 ) -> None:
     """Strip a training checkpoint to inference weights (what model/weights/ ships)."""
     from robocal.model.checkpoint import export_weights  # UsageError for a bad checkpoint

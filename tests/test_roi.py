@@ -782,14 +782,27 @@ def test_export_then_stacks_a_head_on_the_same_first_stage(
     assert ckpt["meta"]["roi2"]["from"] == str(roi_run.best)
     det = Detector.load(out)
     assert isinstance(det.detect(synthetic_scene(np.random.default_rng(1), True, 3000)[0]), list)
-    # Refused, nothing written: a first stage alone, a cascade already, another first stage.
-    for then, why in ((roi_run.first, "no second stage"), (out, "already has a second head")):
+    # A grouped second head keeps its own shape.
+    res = robocal("export", str(roi_run.best), str(tmp_path / "rev.pt"), "--then", str(grouped))
+    assert res.returncode == 0, res.stderr
+    rev = Detector.load(tmp_path / "rev.pt")
+    assert rev.cfg.roi_groups == 0 and rev.cfg.roi2_groups == 8
+    assert rev.model.roi2 is not None and rev.model.roi2.groups == 8
+    assert isinstance(rev.detect(synthetic_scene(np.random.default_rng(2), True, 3000)[0]), list)
+    # Refused, nothing written: a first stage alone, a cascade already, itself, a head run
+    # with hypotheses, other settings, another first stage.
+    for then, why in ((roi_run.first, "no second stage"), (out, "already has a second head"),
+                      (grouped, "the same checkpoint")):
         assert_usage_error(robocal("export", str(grouped), str(tmp_path / "x.pt"), "--then",
                                    str(then)), why)
-    other = tmp_path / "other.pt"
-    write_random_checkpoint(other, seed=7)
-    with pytest.raises(UsageError, match="first stages differ|no second stage"):
-        export_weights(grouped, tmp_path / "x.pt", then=other)
+    export_weights(roi_run.best, tmp_path / "t4.pt", {"roi_turns": 4})
+    with pytest.raises(UsageError, match="runs once on one hypothesis"):
+        export_weights(grouped, tmp_path / "x.pt", then=tmp_path / "t4.pt")
+    floor = read_checkpoint(roi_run.best)
+    floor["config"]["floor_percentile"] = 5.0  # its crops' heights from another floor
+    torch.save(floor, tmp_path / "floor.pt")
+    with pytest.raises(UsageError, match=r"settings differ in \['floor_percentile'\]"):
+        export_weights(grouped, tmp_path / "x.pt", then=tmp_path / "floor.pt")
     shifted = read_checkpoint(roi_run.best)
     k0 = next(k for k in shifted["model"] if not k.startswith("roi."))
     shifted["model"][k0] = shifted["model"][k0] + 1
@@ -797,6 +810,10 @@ def test_export_then_stacks_a_head_on_the_same_first_stage(
     with pytest.raises(UsageError, match="first stages differ"):
         export_weights(grouped, tmp_path / "x.pt", then=tmp_path / "shifted.pt")
     assert not (tmp_path / "x.pt").exists()
+    # A cascade is not trained on: each head is trained alone, then stacked.
+    rcfg0 = RoiTrainConfig(time_budget_min=0.05, max_epochs=1, batch_size=16)
+    with pytest.raises(ValueError, match="cascade"):
+        train_roi(roi_run.crops, out, tmp_path / "c", rcfg0, log=lambda _: None)
 
 
 def test_train_roi_ignores_build_crops_temporary_files(roi_run: RoiRun, tmp_path: Path) -> None:
