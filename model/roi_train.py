@@ -88,7 +88,7 @@ def jittered_boxes(gt: np.ndarray, n: int, rng: np.random.Generator, ccfg: CropC
     b[:, 6] = wrap_angle(b[:, 6] + np.pi * (rng.random(len(b)) < ccfg.flip_prob))
     if ccfg.any_yaw_prob > 0:  # drawn after the rest: any_yaw_prob 0 keeps version 3's boxes
         turn = rng.random(len(b)) < ccfg.any_yaw_prob
-        b[turn, 6] = wrap_angle(gt[np.repeat(np.arange(len(gt)), n)[turn], 6]
+        b[turn, 6] = wrap_angle(np.repeat(gt[:, 6], n)[turn]
                                 + rng.uniform(-np.pi, np.pi, int(turn.sum())))
     return b
 

@@ -357,6 +357,11 @@ class Proposals(nn.Module):
 ROI_IN = 4  # per crop point: x, y, z in the region (each in [-1, 1]), height above the floor
 
 
+def wrap_yaw(a: torch.Tensor) -> torch.Tensor:
+    """Angles (any shape, any range) -> [-pi, pi) (geometry.transforms.wrap_angle, in torch)."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
 def rotate_yaw(v: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     """(...,3) vectors rotated by yaw (...) about z: a box's frame to the cloud's; -yaw back."""
     c, s = torch.cos(yaw), torch.sin(yaw)
@@ -461,8 +466,7 @@ def roi_apply(boxes: torch.Tensor, roi_out: torch.Tensor) -> torch.Tensor:
     """(R,7) proposals, (R,6) RoiHead outputs -> (R,7) refined boxes (size kept)."""
     center = boxes[:, :3] + rotate_yaw(roi_out[:, 1:4], boxes[:, 6])
     yaw = boxes[:, 6] + torch.atan2(roi_out[:, 5], roi_out[:, 4])
-    yaw = torch.remainder(yaw + math.pi, 2 * math.pi) - math.pi
-    return torch.cat([center, boxes[:, 3:6], yaw[:, None]], dim=-1)
+    return torch.cat([center, boxes[:, 3:6], wrap_yaw(yaw)[:, None]], dim=-1)
 
 
 def turned(boxes: torch.Tensor, turns: int) -> torch.Tensor:
@@ -472,7 +476,7 @@ def turned(boxes: torch.Tensor, turns: int) -> torch.Tensor:
         return boxes
     k = torch.arange(1, turns, device=boxes.device, dtype=boxes.dtype) * (2 * math.pi / turns)
     out = boxes[:, None].repeat(1, turns, 1)
-    out[:, 1:, 6] = torch.remainder(out[:, 1:, 6] + k + math.pi, 2 * math.pi) - math.pi
+    out[:, 1:, 6] = wrap_yaw(out[:, 1:, 6] + k)
     return out.reshape(-1, 7)
 
 
@@ -499,8 +503,7 @@ def fuse_turns(boxes: torch.Tensor, p: torch.Tensor, agree_deg: float = 45.0) ->
     w = w / w.sum(-1, keepdim=True)
     centre = (w[..., None] * boxes[..., :3]).sum(1)  # (M,3)
     mean_yaw = torch.atan2((w * torch.sin(yaw)).sum(1), (w * torch.cos(yaw)).sum(1))
-    mean_yaw = torch.remainder(mean_yaw + math.pi, 2 * math.pi) - math.pi
-    return torch.cat([centre, boxes[:, 0, 3:6], mean_yaw[:, None]], dim=-1)
+    return torch.cat([centre, boxes[:, 0, 3:6], wrap_yaw(mean_yaw)[:, None]], dim=-1)
 
 
 def roi_targets(boxes: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -596,7 +599,7 @@ def angle_to_bin(yaw: torch.Tensor, num_bins: int) -> tuple[torch.Tensor, torch.
 def bin_to_angle(cls: torch.Tensor, res: torch.Tensor, num_bins: int) -> torch.Tensor:
     """Inverse of angle_to_bin, wrapped to [-pi, pi)."""
     a = cls.float() * (2 * math.pi / num_bins) + res
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+    return wrap_yaw(a)
 
 
 def decode_yaw(out: dict[str, torch.Tensor], cfg: VoteNetConfig) -> torch.Tensor:
