@@ -68,6 +68,12 @@ class FitConfig:
     min_visible: int = 80  # model points the camera can see: fewer, nothing to verify on
     min_arm_points: int = 15  # shoulder rays that must be measured (the arm's mount in view)
     max_arm_through: float = 0.5  # share of them seen through: no arm stands there
+    # A return this much nearer than the model, outside the robot's box grown by
+    # ``occluder_margin_m``, is something standing in front of the robot: it hides the ray
+    # (no evidence either way) instead of counting against coverage. False: every nearer
+    # return counts against (the rule before 2026-12-18).
+    occluders_hide: bool = True
+    occluder_margin_m: float = 0.05
     cov_scale: float = 25.0  # inflation of the information-matrix covariance (measured)
 
 
@@ -85,6 +91,7 @@ class PoseFit:
     arm_points: int | None  # observed points where the arm must stand (None: joints known)
     verified: bool
     starts: int = 0
+    hidden: int = 0  # visible model rays hidden by something in front, outside the robot's box
     flipped: bool = False  # the winning start was the detector's heading turned round
     reasons: list[str] = field(default_factory=list)  # why verification failed
 
@@ -121,6 +128,68 @@ class _Nearest:
         idx, sq = self._tree.batch_nearest_neighbor_search(q, num_threads=1)
         idx = np.asarray(idx, dtype=np.int64)
         return idx, np.asarray(sq) < d_max * d_max
+
+
+class _RangeImage:
+    """The cloud as the sensor saw it about one direction: each ray cell keeps its nearest
+    return, as the sensor's pixel would. Cells are ``cell_rad`` wide on the gnomonic plane
+    about ``axis`` (about that angle near the axis), over the window ``lo``..``hi`` there."""
+
+    def __init__(self, cloud: np.ndarray, axis: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 cell_rad: float) -> None:
+        axis = axis / np.linalg.norm(axis)
+        e1 = np.cross(axis, [0.0, 0.0, 1.0])
+        if np.linalg.norm(e1) < 1e-9:  # looking straight up or down
+            e1 = np.cross(axis, [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(axis, e1)
+        self.B = np.stack([e1, e2, axis], axis=1)  # upright -> (e1, e2, axis) coordinates
+        self.lo, self.cell = lo, cell_rad
+        self.shape = np.ceil((hi - lo) / cell_rad).astype(np.int64) + 1
+        self.range = np.full(int(self.shape[0] * self.shape[1]), np.inf)
+        # Column by column: boolean masks over (N, 2) arrays cost several times more here
+        # (a Kinect frame is 300k points, and every fit builds one of these).
+        gc = cloud @ self.B
+        z = gc[:, 2]
+        front = z > 1e-6
+        z = np.where(front, z, 1.0)
+        u, v = gc[:, 0] / z, gc[:, 1] / z
+        win = front & (u >= lo[0]) & (u <= hi[0]) & (v >= lo[1]) & (v <= hi[1])
+        cu = ((u[win] - lo[0]) / cell_rad).astype(np.int64)  # >= 0: floor is truncation
+        cv = ((v[win] - lo[1]) / cell_rad).astype(np.int64)
+        pw = cloud[win]
+        np.minimum.at(self.range, cu * self.shape[1] + cv, np.sqrt(np.einsum("ij,ij->i", pw, pw)))
+
+    @classmethod
+    def about(cls, cloud: np.ndarray, q: np.ndarray, cell_rad: float,
+              pad_rad: float) -> _RangeImage:
+        """A window round the directions of points q (M,3), ``pad_rad`` wider on each side."""
+        d = q / np.linalg.norm(q, axis=1, keepdims=True)
+        img = cls.__new__(cls)
+        axis = d.mean(axis=0)
+        probe = cls(np.zeros((0, 3)), axis, np.zeros(2), np.zeros(2), cell_rad)
+        g = d @ probe.B
+        g = g[:, :2] / np.maximum(g[:, 2:3], 1e-6)
+        img.__init__(cloud, axis, g.min(axis=0) - pad_rad, g.max(axis=0) + pad_rad, cell_rad)
+        return img
+
+    def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points q (M,3, upright) -> measured minus model range along each one's ray (M,),
+        and whether that ray has a measurement (M,) bool (outside the window: none)."""
+        rq = np.linalg.norm(q, axis=1)
+        gq = q @ self.B
+        ok = gq[:, 2] > 1e-6
+        uv = gq[:, :2] / np.where(ok, gq[:, 2], 1.0)[:, None]
+        c = np.floor((uv - self.lo) / self.cell).astype(np.int64)
+        ok &= (c >= 0).all(axis=1) & (c < self.shape).all(axis=1)
+        seen = np.full(len(q), np.inf)
+        seen[ok] = self.range[c[ok, 0] * self.shape[1] + c[ok, 1]]
+        hit = np.isfinite(seen)
+        return np.where(hit, seen - rq, 0.0), hit
+
+
+# A fit's view of the camera's rays: the range image, and the (lo, hi) box the robot fills.
+_Sight = tuple[_RangeImage, np.ndarray, np.ndarray]
 
 
 class PoseFitter:
@@ -205,13 +274,14 @@ class PoseFitter:
         if len(near) < 10 or len(P) == 0:
             return self._fail(T_upright_base0, "no points near the detection")
         tree = _Nearest(near)
+        sight = self._sight(cloud, near, P, T_upright_base0, joints)
         # Starts: the detector's heading, its flip, and the headings between, 45 degrees
         # apart: a detector off by tens of degrees, or backwards, starts outside the basin.
         starts = [yaw0 + k * np.pi / 4 for k in (0, 4, 1, -1, 2, -2, 3, -3)][: cfg.starts]
         lo, hi = cfg.coarse_corr_m
         mid = hi + (lo - hi) * 0.6  # where the short first rounds of the other starts end
         results = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, yaw0]),
-                             cfg.coarse_iters, (lo, hi))]
+                             cfg.coarse_iters, (lo, hi), sight)]
         first = results[0]
         # The detector's heading explains the surface and something stands above the arm's
         # mount there (so it is not the Husky turned round): the turn-round need not be tried.
@@ -221,17 +291,17 @@ class PoseFitter:
             self._arm_count(near, _pose(*first[0])) >= cfg.min_arm_points
         if not settled and len(starts) > 1:
             results.append(self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, starts[1]]),
-                                     cfg.coarse_iters, (lo, hi)))
+                                     cfg.coarse_iters, (lo, hi), sight))
         # The detector's heading or its flip explains the surface: no need to look round.
         if not settled and max(r[1] / max(r[3], 1) for r in results) < cfg.good_enough \
                 and len(starts) > 2:
             # Successive halving: every other heading a few iterations, the best two on.
             short = cfg.coarse_iters // 3
-            others = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]), short, (lo, mid))
-                      for y in starts[2:]]
+            others = [self._icp(tree, near, Pc, Nc, np.array([x0, y0, z0, y]), short, (lo, mid),
+                                sight) for y in starts[2:]]
             for r in sorted(others, key=lambda r: r[1])[-2:]:
                 results.append(self._icp(tree, near, Pc, Nc, r[0], cfg.coarse_iters - short,
-                                         (mid, hi)))
+                                         (mid, hi), sight))
         best = max(range(len(results)), key=lambda i: results[i][1])
         # The Husky alone is nearly symmetric front to back: where the two best headings
         # explain the surface about equally, the one with something above the arm's mount
@@ -249,7 +319,8 @@ class PoseFitter:
                   if abs(wrap_angle(r[0][3] - params[3])) > np.pi / 2]
         ambiguous = joints is not None and bool(rivals) and \
             max(rivals) >= cfg.ambiguous_ratio * results[best][1]
-        params, _, H, _ = self._icp(tree, near, P, N, params, cfg.fine_iters, cfg.fine_corr_m)
+        params, _, H, _ = self._icp(tree, near, P, N, params, cfg.fine_iters, cfg.fine_corr_m,
+                                    sight)
         T = _pose(*params)
         fit = self._verify(cloud, near, P, N, T, joints, H, arm_samples)
         if ambiguous:
@@ -294,11 +365,60 @@ class PoseFitter:
         np.minimum.at(nearest, key, r)
         return r <= nearest[key] + cfg.zbuffer_depth_m
 
+    def _sight(self, cloud: np.ndarray, near: np.ndarray, P: np.ndarray, T0: np.ndarray,
+               joints: dict[str, float] | None) -> _Sight | None:
+        """What the fit may ask of the camera's rays (``FitConfig.occluders_hide``): the
+        cloud's range image over every ray the model can take during the fit, and the box the
+        robot fills; None where the fit looks at the model's self-occlusion only (the rule
+        before 2026-12-18, or a camera too close to the robot for one window)."""
+        cfg = self.cfg
+        if not cfg.occluders_hide:
+            return None
+        q = np.concatenate([P @ T0[:3, :3].T + T0[:3, 3], near])
+        d = q / np.linalg.norm(q, axis=1, keepdims=True)
+        axis = d.mean(axis=0)
+        axis /= np.linalg.norm(axis)
+        if float((d @ axis).min()) < np.cos(np.radians(60)):
+            return None
+        # The window: where the start's model and the observed points near it are, grown by
+        # as far as a fit moves (0.4 m at the first correspondences) seen from there.
+        pad = 0.45 / max(float(np.linalg.norm(T0[:3, 3])), 0.5)
+        lo, hi = self._box(joints)
+        return _RangeImage.about(cloud, q, cfg.ray_rad, pad), lo, hi
+
+    def _in_sight(self, sight: _Sight, Pw: np.ndarray,
+                  R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(M,) bool: model points (upright, the pose R, t) whose ray has a measurement that
+        is not a nearer surface outside the robot's box: those the camera can see."""
+        rays, lo, hi = sight
+        diff, hit = rays.lookup(Pw)
+        return hit & ~self._occluded(Pw, diff, hit, R, t, lo, hi)
+
+    def _occluded(self, q: np.ndarray, diff: np.ndarray, hit: np.ndarray, R: np.ndarray,
+                  t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """(M,) bool: model points q (upright; the robot at R, t) whose ray's return (range
+        ``diff`` from q, ``hit``) is a nearer surface outside the robot's box (lo, hi in the
+        base frame, grown by ``occluder_margin_m``): something in front of the robot."""
+        front = np.flatnonzero(hit & (diff < -self.cfg.on_surface_m))
+        out = np.zeros(len(q), dtype=bool)
+        if len(front):
+            # The nearer return itself, on the model point's ray, in the base frame.
+            r = np.linalg.norm(q[front], axis=1)
+            local = (q[front] * ((r + diff[front]) / r)[:, None] - t) @ R
+            m = self.cfg.occluder_margin_m
+            inside = (local >= lo - m).all(axis=1) & (local <= hi + m).all(axis=1)
+            out[front[~inside]] = True
+        return out
+
     def _icp(self, tree: _Nearest, near: np.ndarray, P: np.ndarray, N: np.ndarray,
-             params: np.ndarray, iters: int, corr: tuple[float, float]
+             params: np.ndarray, iters: int, corr: tuple[float, float],
+             sight: _Sight | None = None
              ) -> tuple[np.ndarray, float, np.ndarray, int]:
         """4-DoF robust point-to-plane ICP -> (x, y, z, yaw), score (surface points within
-        3 cm), information (4,4), visible model points."""
+        3 cm), information (4,4), visible model points. With ``sight`` (``_sight``) only the
+        model's surface the camera can see takes part: a part outside the image or behind
+        something nearer has nothing to pull towards, and what it would pull towards (the
+        occluder, the image's edge) is not the robot."""
         cfg = self.cfg
         params = params.astype(np.float64).copy()
         H = np.zeros((4, 4))
@@ -311,6 +431,8 @@ class PoseFitter:
             Nw = N @ R.T
             if it % 3 == 0:
                 vis = self._visible(Pw)
+                if sight is not None:
+                    vis[vis] = self._in_sight(sight, Pw[vis], R, params[:3])
             q, n = Pw[vis], Nw[vis]
             idx, ok = tree.query(q, d_max)
             if ok.sum() < 6:
@@ -366,10 +488,20 @@ class PoseFitter:
         # only) is asked the same: something must stand there, or be in front of it.
         shoulder = joints is None and self._shoulder is not None
         S = self._shoulder @ T[:3, :3].T + T[:3, 3] if shoulder else np.zeros((0, 3))
-        covered = through = measured = 0
+        covered = through = measured = hidden = 0
         arm_measured = arm_through = 0
+        lo_box, hi_box = self._box(joints)
         if len(q):
-            diff, hit = self._along_rays(cloud, np.concatenate([q, S]))
+            qs = np.concatenate([q, S])
+            diff, hit = self._along_rays(cloud, qs)
+            if cfg.occluders_hide:
+                # The model's own rays only: for the shoulder's, something in front of it
+                # still says that something stands there.
+                occluded = self._occluded(q, diff[: len(q)], hit[: len(q)], T[:3, :3],
+                                          T[:3, 3], lo_box, hi_box)
+                hidden = int(occluded.sum())
+                hit = hit.copy()
+                hit[: len(q)] &= ~occluded
             d_model, d_arm = diff[: len(q)][hit[: len(q)]], diff[len(q):][hit[len(q):]]
             if not shoulder and arm_samples is not None:
                 # With joints the arm is in the model: its own measured rays are the evidence
@@ -384,14 +516,7 @@ class PoseFitter:
         seen_through = through / max(measured, 1)
         # Observed points in the rigid part's box (above the floor) that lie on the model.
         local = (near - T[:3, 3]) @ T[:3, :3]
-        lo = self.rigid_min.copy()
-        lo[2] = max(lo[2], 0.04)  # the floor under the robot is not the robot
-        if joints is not None:
-            lo, hi = np.minimum(lo, self.box_min), np.maximum(self.rigid_max, self.box_max)
-            lo[2] = 0.04
-        else:
-            hi = self.rigid_max
-        inbox = (local >= lo).all(axis=1) & (local <= hi).all(axis=1)
+        inbox = (local >= lo_box).all(axis=1) & (local <= hi_box).all(axis=1)
         if inbox.sum() > 0:
             model_tree = cKDTree(Pw)
             d_in, idx = model_tree.query(near[inbox], distance_upper_bound=cfg.on_surface_m)
@@ -437,37 +562,25 @@ class PoseFitter:
             cov = np.diag([1.0, 1.0, 1.0, 1.0])
         return PoseFit(T_upright_base=T, cov=cov, rmse_m=rmse if np.isfinite(rmse) else 1.0,
                        inlier_frac=inlier_frac, coverage=coverage, seen_through=seen_through,
-                       visible=n_vis, arm_points=arm, verified=not reasons, reasons=reasons)
+                       visible=n_vis, arm_points=arm, verified=not reasons, reasons=reasons,
+                       hidden=hidden)
+
+    def _box(self, joints: dict[str, float] | None) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) base-frame corners of where the robot stands, above the floor: the rigid
+        part's box without joints (the arm's reach is unknown), with them the whole robot's."""
+        lo = self.rigid_min.copy()
+        lo[2] = max(lo[2], 0.04)  # the floor under the robot is not the robot
+        if joints is not None:
+            lo, hi = np.minimum(lo, self.box_min), np.maximum(self.rigid_max, self.box_max)
+            lo[2] = 0.04
+        else:
+            hi = self.rigid_max
+        return lo, hi
 
     def _along_rays(self, cloud: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For points q (M,3, upright): measured minus model range along each one's ray (M,),
         and whether that ray has a measurement (M,) bool."""
-        cfg = self.cfg
-        rq = np.linalg.norm(q, axis=1)
-        dq = q / rq[:, None]
-        axis = dq.mean(axis=0)
-        axis /= np.linalg.norm(axis)
-        e1 = np.cross(axis, [0.0, 0.0, 1.0])
-        e1 /= max(np.linalg.norm(e1), 1e-9)
-        e2 = np.cross(axis, e1)
-        B = np.stack([e1, e2, axis], axis=1)  # upright -> (e1, e2, axis) coordinates
-        gq = dq @ B
-        gq = gq[:, :2] / gq[:, 2:3]
-        lo_g = gq.min(axis=0) - 2 * cfg.ray_rad
-        hi_g = gq.max(axis=0) + 2 * cfg.ray_rad
-        gc = cloud @ B
-        front = gc[:, 2] > 1e-6
-        gc, cl = gc[front], cloud[front]
-        uv = gc[:, :2] / gc[:, 2:3]
-        win = (uv >= lo_g).all(axis=1) & (uv <= hi_g).all(axis=1)
-        shape = np.ceil((hi_g - lo_g) / cfg.ray_rad).astype(np.int64) + 1
-        grid = np.full(int(shape[0] * shape[1]), np.inf)
-        cell = np.floor((uv[win] - lo_g) / cfg.ray_rad).astype(np.int64)
-        np.minimum.at(grid, cell[:, 0] * shape[1] + cell[:, 1], np.linalg.norm(cl[win], axis=1))
-        qc = np.floor((gq - lo_g) / cfg.ray_rad).astype(np.int64)
-        seen = grid[qc[:, 0] * shape[1] + qc[:, 1]]
-        hit = np.isfinite(seen)
-        return np.where(hit, seen - rq, 0.0), hit
+        return _RangeImage.about(cloud, q, self.cfg.ray_rad, 2 * self.cfg.ray_rad).lookup(q)
 
     def _fail(self, T: np.ndarray, why: str) -> PoseFit:
         return PoseFit(T_upright_base=T, cov=np.eye(4), rmse_m=1.0, inlier_frac=0.0,

@@ -87,7 +87,8 @@ class Service:
             from robocal.model.robot_model import load_robot_model
 
             prof = det.profile
-            self.fitter = PoseFitter(load_robot_model(prof), FitConfig(),
+            cfg = FitConfig(occluders_hide=self.settings.verify_occluders_hide)
+            self.fitter = PoseFitter(load_robot_model(prof), cfg,
                                      box_min=prof.box_min, box_max=prof.box_max)
         log.info("model loaded in %.1f s: %s on %s, %d torch threads", time.perf_counter() - t0,
                  self.settings.checkpoint or "shipped weights", det.device, threads)

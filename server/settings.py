@@ -67,6 +67,10 @@ class Settings(BaseSettings):
     verify_top_k: int = Field(2, ge=1, description="Detections per frame refined and verified.")
     verify_min_score: float = Field(0.1, ge=0.0, le=1.0,
                                     description="Detections below this score are not fitted.")
+    verify_occluders_hide: bool = Field(
+        True, description="Something nearer than the robot, outside its box, hides the rays "
+                          "behind it (false: they count against coverage, the rule before "
+                          "2026-12-18; model/refine.py FitConfig.occluders_hide).")
     # The robot's own localisation noise per frame (AMCL-like), added to each frame's
     # measured detection uncertainty in the fusion.
     loc_sigma_m: float = Field(0.02, gt=0.0)

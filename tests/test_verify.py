@@ -19,7 +19,7 @@ from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle, yaw_of
 from robocal.model.dataset import Dataset
 from robocal.model.detector import DEFAULT_WEIGHTS, Detector
 from robocal.model.profiles import load_profile
-from robocal.model.refine import PoseFitter
+from robocal.model.refine import FitConfig, PoseFitter, _RangeImage
 from robocal.model.robot_model import build_robot_model, load_robot_model
 from robocal.model.synth import SynthConfig, generate
 from robocal.server.settings import Settings
@@ -89,6 +89,118 @@ def test_model_at_the_truth_explains_the_depth(arm_moving: Dataset, fitter: Pose
                              np.eye(4), arm)
         assert fit.coverage > 0.7 and fit.inlier_frac > 0.9 and fit.rmse_m < 0.006, fid
         assert fit.seen_through < 0.05 and fit.verified, fit.reasons
+
+
+def test_range_image_matches_brute_force() -> None:
+    """Each ray cell keeps its nearest return: against a loop over every point."""
+    rng = np.random.default_rng(0)
+    cloud = np.column_stack([rng.uniform(-1, 1, 4000), rng.uniform(1.5, 4, 4000),
+                             rng.uniform(-1, 1, 4000)])
+    q = np.column_stack([rng.uniform(-0.8, 0.8, 500), rng.uniform(1, 3, 500),
+                         rng.uniform(-0.8, 0.8, 500)])
+    img = _RangeImage.about(cloud, q, 0.02, 0.04)
+
+    def cell(p: np.ndarray) -> tuple[int, int] | None:
+        g = img.B.T @ p
+        if g[2] <= 1e-6:
+            return None
+        c = np.floor((g[:2] / g[2] - img.lo) / img.cell).astype(int)
+        return (int(c[0]), int(c[1])) if (c >= 0).all() and (c < img.shape).all() else None
+
+    nearest: dict[tuple[int, int], float] = {}
+    for p in cloud:
+        c = cell(p)
+        if c is not None:
+            nearest[c] = min(nearest.get(c, np.inf), float(np.linalg.norm(p)))
+    diff, hit = img.lookup(q)
+    for k, p in enumerate(q):
+        want = nearest.get(cell(p))
+        assert hit[k] == (want is not None)
+        if want is not None:
+            assert diff[k] == pytest.approx(want - np.linalg.norm(p), abs=1e-9)
+    assert 0.3 < hit.mean() < 1.0  # both cases were tested
+    # A plane at a known range: every ray that meets it measures it.
+    g = np.arange(-2.0, 2.0, 0.01)
+    gx, gz = np.meshgrid(g, g)
+    plane = np.column_stack([gx.ravel(), np.full(gx.size, 3.0), gz.ravel()])
+    near = q[np.abs(q[:, [0, 2]]).max(axis=1) < 0.5]
+    d, h = _RangeImage.about(plane, near, 0.01, 0.02).lookup(near)
+    on_plane = near * (3.0 / near[:, 1])[:, None]
+    want = np.linalg.norm(on_plane, axis=1) - np.linalg.norm(near, axis=1)
+    # within a cell's width at that range (the nearest return in the cell, not on the ray)
+    assert h.all() and np.abs(d - want).max() < 0.01 * 3.5
+
+
+def _occluded(pts: np.ndarray, T_true: np.ndarray, profile) -> np.ndarray:
+    """The cloud with a plank standing 0.4 m in front of the robot, hiding the half of it on
+    the camera's left: the robot's points there moved along their rays onto the plank."""
+    local = (pts - T_true[:3, 3]) @ T_true[:3, :3]
+    robot = (local >= np.asarray(profile.box_min) - 0.02).all(axis=1) & \
+        (local <= np.asarray(profile.box_max) + 0.02).all(axis=1) & (local[:, 2] > 0.04)
+    az = np.arctan2(pts[:, 1], pts[:, 0])
+    left = robot & (az > np.median(az[robot]))
+    r = np.linalg.norm(pts, axis=1)
+    out = pts.copy()
+    out[left] *= ((r[robot].min() - 0.4) / r[left])[:, None]
+    return out
+
+
+@pytest.mark.parametrize("joints_sent", [False, True])
+def test_an_occluder_in_front_hides_the_robot_and_does_not_refute_it(
+        arm_moving: Dataset, fitter: PoseFitter, profile, joints_sent: bool) -> None:
+    """Furniture or a person in front of the robot hides part of it: verification asks the
+    rest (before 2026-12-18 every hidden ray counted against coverage, and the fit pulled the
+    hidden part of the model towards the occluder)."""
+    old = PoseFitter(fitter.model, FitConfig(occluders_hide=False), box_min=profile.box_min,
+                     box_max=profile.box_max)
+    rng = np.random.default_rng(1)
+    verified = {"old": 0, "new": 0}
+    for fid in arm_moving.ids:
+        pts, T_true, joints = truth_upright(arm_moving, fid)
+        pts = _occluded(pts, T_true, profile)
+        q = joints if joints_sent else None
+        P, N, arm = fitter._model(q)[0]
+        at_truth = fitter._verify(pts, fitter._crop(pts, T_true), P, N, T_true, q,
+                                  np.eye(4), arm)
+        before = old._verify(pts, old._crop(pts, T_true), P, N, T_true, q, np.eye(4), arm)
+        assert at_truth.hidden > 50 and before.hidden == 0, fid
+        assert before.coverage < at_truth.coverage - 0.1, fid
+        d = rng.normal(size=2)
+        d = 0.15 * d / np.linalg.norm(d)
+        T0 = make_T(rot_z(yaw_of(T_true[:3, :3]) + np.radians(25)),
+                    T_true[:3, 3] + [d[0], d[1], 0.0])
+        for name, f in (("old", old), ("new", fitter)):
+            fit = f.fit(pts, T0, q)
+            err = np.linalg.norm(fit.T_upright_base[:3, 3] - T_true[:3, 3])
+            yaw = abs(wrap_angle(yaw_of(fit.T_upright_base[:3, :3]) - yaw_of(T_true[:3, :3])))
+            if fit.verified:  # a verified pose is a correct one, whatever the rule
+                assert err < 0.015 and np.degrees(yaw) < 1.0, (name, fid, err, np.degrees(yaw))
+                verified[name] += 1
+    # Measured (seed 31): old 0 of 8 either way; new 7 of 8 without joints, 6 with (with
+    # joints the box is the arm's whole reach, and the plank stands partly inside it).
+    assert verified["new"] >= 5 and verified["old"] <= 2, verified
+
+
+def test_clutter_inside_the_robots_box_still_refutes(arm_moving: Dataset, fitter: PoseFitter,
+                                                      profile) -> None:
+    """A nearer return inside the box is something where the robot would stand (a cabinet
+    round the model): it counts against coverage, as before."""
+    for fid in arm_moving.ids[:4]:
+        pts, T_true, joints = truth_upright(arm_moving, fid)
+        local = (pts - T_true[:3, 3]) @ T_true[:3, :3]
+        robot = (local >= np.asarray(profile.box_min) - 0.02).all(axis=1) & \
+            (local <= np.asarray(profile.box_max) + 0.02).all(axis=1) & (local[:, 2] > 0.04)
+        # Every robot point moved 15 cm towards the camera: still inside the box (grown by
+        # the margin), 15 cm in front of the model.
+        out = pts.copy()
+        r = np.linalg.norm(pts[robot], axis=1)
+        out[robot] *= ((r - 0.15) / r)[:, None]
+        P, N, arm = fitter._model(joints)[0]
+        fit = fitter._verify(out, fitter._crop(out, T_true), P, N, T_true, joints,
+                             np.eye(4), arm)
+        # Counted, not hidden: the rays stay measured and not on the surface.
+        assert fit.hidden < 0.2 * fit.visible, (fid, fit.hidden, fit.visible)
+        assert not fit.verified and fit.coverage < 0.3, (fid, fit.coverage, fit.hidden)
 
 
 @pytest.mark.parametrize("joints_sent", [False, True])
