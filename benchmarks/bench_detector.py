@@ -9,7 +9,9 @@ The timing covers what a server does per frame: depth -> camera points (LUT), th
 transform, then Detector.detect (subsampling, the network, decoding, NMS). Weights do not
 change the network's cost, only NMS's (how many proposals pass the threshold): a random model
 is run with a zero threshold, the worst case for NMS (``--worst-case`` runs a checkpoint so:
-with a second stage, it then judges its full ``roi_proposals`` boxes every frame).
+with a second stage, it then judges its full ``roi_proposals`` boxes every frame). As the
+server, it first asks glibc to keep freed memory (robocal/allocator.py; ``--default-malloc``
+leaves glibc's defaults, to compare).
 """
 
 # ruff: noqa: E402
@@ -30,6 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from robocal.allocator import keep_freed_memory
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import inv_T, make_T, rot_x, transform_points
 from robocal.geometry.upright import T_world_upright
@@ -64,7 +67,10 @@ def main() -> None:
     ap.add_argument("--worst-case", action="store_true",
                     help="checkpoints run with a zero score threshold: NMS over every "
                          "proposal, and a second stage (if any) on its full roi_proposals")
+    ap.add_argument("--default-malloc", action="store_true",
+                    help="leave glibc's allocator defaults (the server keeps freed memory)")
     args = ap.parse_args()
+    kept = False if args.default_malloc else keep_freed_memory()
 
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
     dets: list[tuple[str, Detector]] = []
@@ -107,7 +113,8 @@ def main() -> None:
             shape[name] = (n_pts, n_det)
     print(f"torch threads {torch.get_num_threads()}  numba threads {numba_threads()}  "
           f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY')}  load {os.getloadavg()[0]:.2f}"
-          f"{'  worst case (score threshold 0)' if args.worst_case else ''}")
+          f"{'  worst case (score threshold 0)' if args.worst_case else ''}"
+          f"  malloc {'keeps freed memory' if kept else 'glibc defaults'}")
     for name, det in dets:
         cfg = det.cfg
         n_pts, n_det = shape[name]

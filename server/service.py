@@ -76,6 +76,11 @@ class Service:
         # Imported here: torch and the model stay out of processes that only parse settings.
         import torch
 
+        if self.settings.keep_freed_memory:
+            from robocal.allocator import keep_freed_memory
+
+            keep_freed_memory()
+
         from robocal.model.detector import Detector
 
         threads = self.settings.torch_threads or os.cpu_count() or 1
