@@ -1,0 +1,85 @@
+"""How much of the detector's heading error the depth itself explains: each robot's rendered
+points above the Husky's top plate (the arm and its base link), and the detector's metrics
+split by whether there are any.
+
+    python benchmarks/eval_observable.py DATASET [DATASET ...] [--checkpoint CKPT] [--json OUT]
+
+The Husky alone is symmetric front to back (its surface model tops out at 0.39 m, and its
+parts above 0.3 m span x -0.38 to +0.38 m about the base): with nothing above its plate in
+view, the depth does not say which way it faces, and a detector that gives one heading per
+robot gets about half of those backwards whatever it learnt. Robots count as "heading
+observable" with at least ``--min-points`` of their rendered pixels (the renderer's
+``robot_mask``, as the frame shows them) more than 0.42 m above the floor in the base frame.
+Frames with exactly one robot, as every held-out set here has.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from robocal.geometry.boxes import T_from_box
+from robocal.geometry.transforms import inv_T, transform_points
+from robocal.geometry.upright import T_world_upright
+from robocal.model.dataset import Dataset, DepthFrame, Sample
+from robocal.model.detector import Detector
+from robocal.model.evaluate import _scored_dataset, compute_metrics, json_safe
+
+PLATE_M = 0.42  # above the Husky's highest point (0.391 m): only the arm stands there
+
+
+def above_plate(ds: Dataset, frame: DepthFrame, sample: Sample, center_base: np.ndarray) -> int:
+    """The robot's rendered pixels more than PLATE_M above the floor, in its base frame."""
+    if frame.robot_mask is None:
+        raise ValueError(f"{ds.root}: frame {frame.id} has no robot_mask (not rendered?)")
+    lut = ds.sensor.lut.reshape(-1, 2)
+    m = frame.robot_mask.reshape(-1) & (frame.depth.reshape(-1) > 0)
+    z = frame.depth.reshape(-1)[m] * ds.sensor.depth_unit_m
+    if ds.sensor.depth_kind == "radial":
+        z = z / np.sqrt(lut[m, 0] ** 2 + lut[m, 1] ** 2 + 1)
+    cam = np.stack([lut[m, 0] * z, lut[m, 1] * z, z], axis=1)
+    T_wu = T_world_upright(frame.T_world_camera, ds.world_up)
+    up = transform_points(inv_T(T_wu) @ frame.T_world_camera, cam)
+    T = T_from_box(sample.boxes[0], center_base)
+    return int((((up - T[:3, 3]) @ T[:3, :3])[:, 2] > PLATE_M).sum())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data", nargs="+", type=Path)
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--min-points", type=int, default=30)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    det = Detector.load(args.checkpoint)
+    cb = det.profile.box_center_base
+    groups: dict[str, list] = {"heading observable": [], "base only": []}
+    counts: list[int] = []
+    for root in args.data:
+        ds = Dataset(root)
+        usable = [f for f in ds.ids if (lab := ds.label(f)) is not None and lab.usable]
+        for fid, (_, sample, _, res) in zip(usable, _scored_dataset(det, ds, 100, None),
+                                            strict=True):
+            if len(sample.boxes) != 1:
+                continue
+            n = above_plate(ds, ds.frame(fid), sample, cb)
+            counts.append(n)
+            groups["heading observable" if n >= args.min_points else "base only"].append(res)
+    out = {"data": [str(d) for d in args.data], "checkpoint": str(args.checkpoint or "shipped"),
+           "min_points": args.min_points, "above_plate": counts, "groups": {}}
+    for name, results in groups.items():
+        m = compute_metrics(results, cb)
+        out["groups"][name] = {"robots": len(results), "ap50": json_safe(m.ap50),
+                               "ap25": json_safe(m.ap25), "flip_rate": json_safe(m.flip_rate),
+                               "yaw_err_median_deg": json_safe(m.yaw_err_median_deg)}
+        print(f"{name}: {len(results)} robots, AP@0.5 {m.ap50:.3f}, flips "
+              f"{100 * m.flip_rate:.1f} %, yaw median {m.yaw_err_median_deg:.1f} deg")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
