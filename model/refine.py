@@ -133,23 +133,21 @@ class _Nearest:
 class _RangeImage:
     """The cloud as the sensor saw it about one direction: each ray cell keeps its nearest
     return, as the sensor's pixel would. Cells are ``cell_rad`` wide on the gnomonic plane
-    about ``axis`` (about that angle near the axis), over the window ``lo``..``hi`` there."""
+    about the basis ``B``'s third axis (about that angle near the axis), over the window
+    ``lo``..``hi`` there."""
 
-    def __init__(self, cloud: np.ndarray, axis: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+    # The window's half-width on the gnomonic plane at most: tan 76 deg. Rays further from
+    # the axis have no cell (no measurement), and the grid stays under 1,400 cells a side.
+    MAX_TAN = 4.0
+
+    def __init__(self, cloud: np.ndarray, B: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                  cell_rad: float) -> None:
-        axis = axis / np.linalg.norm(axis)
-        e1 = np.cross(axis, [0.0, 0.0, 1.0])
-        if np.linalg.norm(e1) < 1e-9:  # looking straight up or down
-            e1 = np.cross(axis, [1.0, 0.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(axis, e1)
-        self.B = np.stack([e1, e2, axis], axis=1)  # upright -> (e1, e2, axis) coordinates
-        self.lo, self.cell = lo, cell_rad
+        self.B, self.lo, self.cell = B, lo, cell_rad
         self.shape = np.ceil((hi - lo) / cell_rad).astype(np.int64) + 1
         self.range = np.full(int(self.shape[0] * self.shape[1]), np.inf)
         # Column by column: boolean masks over (N, 2) arrays cost several times more here
         # (a Kinect frame is 300k points, and every fit builds one of these).
-        gc = cloud @ self.B
+        gc = cloud @ B
         z = gc[:, 2]
         front = z > 1e-6
         z = np.where(front, z, 1.0)
@@ -160,18 +158,30 @@ class _RangeImage:
         pw = cloud[win]
         np.minimum.at(self.range, cu * self.shape[1] + cv, np.sqrt(np.einsum("ij,ij->i", pw, pw)))
 
+    @staticmethod
+    def basis(axis: np.ndarray) -> np.ndarray:
+        """(3,3): upright -> (e1, e2, axis) coordinates, e1 horizontal."""
+        axis = axis / np.linalg.norm(axis)
+        e1 = np.cross(axis, [0.0, 0.0, 1.0])
+        if np.linalg.norm(e1) < 1e-9:  # looking straight up or down
+            e1 = np.cross(axis, [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        return np.stack([e1, np.cross(axis, e1), axis], axis=1)
+
     @classmethod
     def about(cls, cloud: np.ndarray, q: np.ndarray, cell_rad: float,
               pad_rad: float) -> _RangeImage:
-        """A window round the directions of points q (M,3), ``pad_rad`` wider on each side."""
+        """A window round the directions of points q (M,3), ``pad_rad`` wider on each side
+        (within MAX_TAN of their mean direction)."""
         d = q / np.linalg.norm(q, axis=1, keepdims=True)
-        img = cls.__new__(cls)
         axis = d.mean(axis=0)
-        probe = cls(np.zeros((0, 3)), axis, np.zeros(2), np.zeros(2), cell_rad)
-        g = d @ probe.B
-        g = g[:, :2] / np.maximum(g[:, 2:3], 1e-6)
-        img.__init__(cloud, axis, g.min(axis=0) - pad_rad, g.max(axis=0) + pad_rad, cell_rad)
-        return img
+        B = cls.basis(axis if np.linalg.norm(axis) > 1e-6 else d[0])  # all round: any one
+        g = d @ B
+        g = g[g[:, 2] > 1e-6]
+        uv = g[:, :2] / g[:, 2:3] if len(g) else np.zeros((1, 2))
+        lo = np.maximum(uv.min(axis=0) - pad_rad, -cls.MAX_TAN)
+        hi = np.minimum(uv.max(axis=0) + pad_rad, cls.MAX_TAN)
+        return cls(cloud, B, lo, np.maximum(hi, lo), cell_rad)
 
     def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points q (M,3, upright) -> measured minus model range along each one's ray (M,),

@@ -129,6 +129,14 @@ def test_range_image_matches_brute_force() -> None:
     want = np.linalg.norm(on_plane, axis=1) - np.linalg.norm(near, axis=1)
     # within a cell's width at that range (the nearest return in the cell, not on the ray)
     assert h.all() and np.abs(d - want).max() < 0.01 * 3.5
+    # Points all round the camera (it stands inside the robot's crop): the window is capped,
+    # and the rays behind or beside the axis have no cell rather than a vast grid.
+    a = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    ring = np.column_stack([np.cos(a), np.sin(a), np.zeros_like(a)])
+    img = _RangeImage.about(ring * 2.0, ring, 0.006, 0.012)
+    assert (img.shape <= 2 * _RangeImage.MAX_TAN / 0.006 + 2).all()
+    d, h = img.lookup(ring)
+    assert h.any() and not h.all() and np.abs(d[h] - 1.0).max() < 0.05
 
 
 def _occluded(pts: np.ndarray, T_true: np.ndarray, profile) -> np.ndarray:
