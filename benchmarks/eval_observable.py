@@ -4,13 +4,14 @@ split by whether there are any.
 
     python benchmarks/eval_observable.py DATASET [DATASET ...] [--checkpoint CKPT] [--json OUT]
 
-The Husky alone is symmetric front to back (its surface model tops out at 0.39 m, and its
-parts above 0.3 m span x -0.38 to +0.38 m about the base): with nothing above its plate in
-view, the depth does not say which way it faces, and a detector that gives one heading per
-robot gets about half of those backwards whatever it learnt. Robots count as "heading
+The Husky alone is nearly symmetric front to back (its surface model tops out at 0.39 m,
+and its parts above 0.3 m span x -0.38 to +0.38 m about the base): with nothing above its
+plate in view, the depth says little of which way it faces, and a detector that gives one
+heading per robot can only guess it there (about half backwards). Robots count as "heading
 observable" with at least ``--min-points`` of their rendered pixels (the renderer's
-``robot_mask``, as the frame shows them) more than 0.42 m above the floor in the base frame.
-Frames with exactly one robot, as every held-out set here has.
+``robot_mask``, as the frame shows them, within the sensor's range) more than 0.42 m above
+the floor in the base frame: a heuristic cut, not a proof. Frames with exactly one robot, as
+every held-out set here has.
 """
 
 from __future__ import annotations
@@ -35,12 +36,8 @@ def above_plate(ds: Dataset, frame: DepthFrame, sample: Sample, center_base: np.
     """The robot's rendered pixels more than PLATE_M above the floor, in its base frame."""
     if frame.robot_mask is None:
         raise ValueError(f"{ds.root}: frame {frame.id} has no robot_mask (not rendered?)")
-    lut = ds.sensor.lut.reshape(-1, 2)
-    m = frame.robot_mask.reshape(-1) & (frame.depth.reshape(-1) > 0)
-    z = frame.depth.reshape(-1)[m] * ds.sensor.depth_unit_m
-    if ds.sensor.depth_kind == "radial":
-        z = z / np.sqrt(lut[m, 0] ** 2 + lut[m, 1] ** 2 + 1)
-    cam = np.stack([lut[m, 0] * z, lut[m, 1] * z, z], axis=1)
+    # The robot's pixels through the sensor, as the detector gets them (its range limits).
+    cam = ds.sensor.points(np.where(frame.robot_mask, frame.depth, 0).astype(frame.depth.dtype))
     T_wu = T_world_upright(frame.T_world_camera, ds.world_up)
     up = transform_points(inv_T(T_wu) @ frame.T_world_camera, cam)
     T = T_from_box(sample.boxes[0], center_base)

@@ -143,6 +143,7 @@ class _RangeImage:
     def __init__(self, cloud: np.ndarray, B: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                  cell_rad: float) -> None:
         self.B, self.lo, self.cell = B, lo, cell_rad
+        self._near: np.ndarray | None = None  # near_hit's dilated mask, made on first use
         self.shape = np.ceil((hi - lo) / cell_rad).astype(np.int64) + 1
         self.range = np.full(int(self.shape[0] * self.shape[1]), np.inf)
         # Column by column: boolean masks over (N, 2) arrays cost several times more here
@@ -187,15 +188,35 @@ class _RangeImage:
         """Points q (M,3, upright) -> measured minus model range along each one's ray (M,),
         and whether that ray has a measurement (M,) bool (outside the window: none)."""
         rq = np.linalg.norm(q, axis=1)
-        gq = q @ self.B
-        ok = gq[:, 2] > 1e-6
-        uv = gq[:, :2] / np.where(ok, gq[:, 2], 1.0)[:, None]
-        c = np.floor((uv - self.lo) / self.cell).astype(np.int64)
-        ok &= (c >= 0).all(axis=1) & (c < self.shape).all(axis=1)
+        c, ok = self._cells(q, rq)
         seen = np.full(len(q), np.inf)
         seen[ok] = self.range[c[ok, 0] * self.shape[1] + c[ok, 1]]
         hit = np.isfinite(seen)
         return np.where(hit, seen - rq, 0.0), hit
+
+    def near_hit(self, q: np.ndarray) -> np.ndarray:
+        """(M,) bool: the cell of q's ray or one of its 8 neighbours has a return."""
+        if self._near is None:
+            has = np.isfinite(self.range).reshape(self.shape)
+            pad = np.pad(has, 1)
+            h, w = has.shape
+            self._near = np.zeros_like(has)
+            for dy in (0, 1, 2):
+                for dx in (0, 1, 2):
+                    self._near |= pad[dy:dy + h, dx:dx + w]
+        c, ok = self._cells(q, np.linalg.norm(q, axis=1))
+        out = np.zeros(len(q), dtype=bool)
+        out[ok] = self._near[c[ok, 0], c[ok, 1]]
+        return out
+
+    def _cells(self, q: np.ndarray, rq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M,2) cell indices of points q's rays, and (M,) whether they are in the window."""
+        gq = (q / np.maximum(rq, 1e-12)[:, None]) @ self.B
+        ok = gq[:, 2] > 1e-6
+        uv = gq[:, :2] / np.where(ok, gq[:, 2], 1.0)[:, None]
+        c = np.floor((uv - self.lo) / self.cell).astype(np.int64)
+        ok &= (c >= 0).all(axis=1) & (c < self.shape).all(axis=1)
+        return c, ok
 
 
 # A fit's view of the camera's rays: the range image, and the (lo, hi) box the robot fills.
@@ -276,7 +297,10 @@ class PoseFitter:
         """Refine ``T_upright_base0`` on ``cloud`` ((N,3) upright, camera at the origin)."""
         cfg = self.cfg
         cloud = np.asarray(cloud, dtype=np.float64).reshape(-1, 3)
+        # Non-finite points, and points at the camera (a points frame's invalid pixels sent
+        # as zeros): no ray to judge along.
         cloud = cloud[np.isfinite(cloud).all(axis=1)]
+        cloud = cloud[np.einsum("ij,ij->i", cloud, cloud) > 0.01]
         (P, N, arm_samples), (Pc, Nc) = self._model(joints)
         x0, y0, z0 = T_upright_base0[:3, 3]
         yaw0 = yaw_of(T_upright_base0[:3, :3])
@@ -396,26 +420,30 @@ class PoseFitter:
         lo, hi = self._box(joints)
         return _RangeImage.about(cloud, q, cfg.ray_rad, pad), lo, hi
 
-    def _in_sight(self, sight: _Sight, Pw: np.ndarray,
-                  R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """(M,) bool: model points (upright, the pose R, t) whose ray has a measurement that
-        is not a nearer surface outside the robot's box: those the camera can see."""
+    def _in_sight(self, sight: _Sight, Pw: np.ndarray, R: np.ndarray, t: np.ndarray,
+                  d_max: float) -> np.ndarray:
+        """(M,) bool: model points (upright, the pose R, t) the camera can see: their ray's
+        cell or one beside it has a return (a sparse cloud leaves cells empty inside the
+        image; outside it, none has one), and that return is not a nearer surface outside the
+        robot's box. The box grows with the correspondence distance ``d_max``: a pose that
+        far off still has the robot's own front face within it."""
         rays, lo, hi = sight
         diff, hit = rays.lookup(Pw)
-        return hit & ~self._occluded(Pw, diff, hit, R, t, lo, hi)
+        margin = max(self.cfg.occluder_margin_m, d_max)
+        return rays.near_hit(Pw) & ~self._occluded(Pw, diff, hit, R, t, lo, hi, margin)
 
     def _occluded(self, q: np.ndarray, diff: np.ndarray, hit: np.ndarray, R: np.ndarray,
-                  t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+                  t: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin: float) -> np.ndarray:
         """(M,) bool: model points q (upright; the robot at R, t) whose ray's return (range
         ``diff`` from q, ``hit``) is a nearer surface outside the robot's box (lo, hi in the
-        base frame, grown by ``occluder_margin_m``): something in front of the robot."""
+        base frame, grown by ``margin``): something in front of the robot."""
         front = np.flatnonzero(hit & (diff < -self.cfg.on_surface_m))
         out = np.zeros(len(q), dtype=bool)
         if len(front):
             # The nearer return itself, on the model point's ray, in the base frame.
             r = np.linalg.norm(q[front], axis=1)
             local = (q[front] * ((r + diff[front]) / r)[:, None] - t) @ R
-            m = self.cfg.occluder_margin_m
+            m = margin
             inside = (local >= lo - m).all(axis=1) & (local <= hi + m).all(axis=1)
             out[front[~inside]] = True
         return out
@@ -442,7 +470,7 @@ class PoseFitter:
             if it % 3 == 0:
                 vis = self._visible(Pw)
                 if sight is not None:
-                    vis[vis] = self._in_sight(sight, Pw[vis], R, params[:3])
+                    vis[vis] = self._in_sight(sight, Pw[vis], R, params[:3], d_max)
             q, n = Pw[vis], Nw[vis]
             idx, ok = tree.query(q, d_max)
             if ok.sum() < 6:
@@ -508,7 +536,7 @@ class PoseFitter:
                 # The model's own rays only: for the shoulder's, something in front of it
                 # still says that something stands there.
                 occluded = self._occluded(q, diff[: len(q)], hit[: len(q)], T[:3, :3],
-                                          T[:3, 3], lo_box, hi_box)
+                                          T[:3, 3], lo_box, hi_box, cfg.occluder_margin_m)
                 hidden = int(occluded.sum())
                 hit = hit.copy()
                 hit[: len(q)] &= ~occluded

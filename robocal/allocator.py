@@ -5,9 +5,10 @@ returns them with ``munmap``, and trims the heap's top back to the system when m
 128 kB is free there. The detector allocates and frees the same few megabytes of tensors
 every frame (a 12k-point cloud's features are 1.5 to 6 MB each), so each frame faults its
 pages in again. Keeping freed memory in the process (``keep_freed_memory``) made a full
-long-throw frame about 12 % faster at p50 on this project's machine (docs/benchmarks.md),
-at the cost of RSS staying at its high-water mark. ``GLIBC_TUNABLES`` (as the training
-recipes set) does the same from the environment, before the process starts.
+long-throw frame 8 to 13 % faster at p50 on this project's machine, and the server answer
+45 to 52 % more frames under load (docs/benchmarks.md), at the cost of RSS staying at its
+high-water mark. The training recipes' ``GLIBC_TUNABLES`` set similar thresholds (and huge
+pages) from the environment, before the process starts.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
+import platform
 
 log = logging.getLogger("robocal")
 
@@ -28,18 +30,21 @@ TRIM_THRESHOLD_BYTES = 2**31 - 1  # the largest an int takes: the heap is never 
 def keep_freed_memory() -> bool:
     """Ask glibc to keep freed memory for reuse (mmap threshold 32 MB, no trimming).
 
-    Process-wide and idempotent; True where it took effect, False where the C library is not
-    glibc (musl, macOS, Windows), which is left as it is.
+    Process-wide and idempotent; True where glibc took both settings, False where the C
+    library is not glibc (musl, macOS, Windows: left as it is) or refused one. An allocator
+    preloaded in glibc's place (jemalloc, tcmalloc) ignores them although glibc says yes.
     """
-    name = ctypes.util.find_library("c")
+    if platform.libc_ver()[0] != "glibc":
+        return False
     try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c")).mallopt
     except (OSError, AttributeError, TypeError):
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    ok = mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1 and \
-        mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES) == 1
-    if not ok:
-        log.warning("mallopt refused the allocator settings: left as they were")
-    return ok
+    refused = [name for name, param, value in
+               (("mmap threshold", M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES),
+                ("trim threshold", M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES))
+               if mallopt(param, value) != 1]
+    if refused:
+        log.warning("glibc's mallopt refused the %s", " and the ".join(refused))
+    return not refused

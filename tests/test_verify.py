@@ -189,8 +189,9 @@ def test_an_occluder_in_front_hides_the_robot_and_does_not_refute_it(
     assert verified["new"] >= 5 and verified["old"] <= 2, verified
 
 
+@pytest.mark.parametrize("joints_sent", [False, True])
 def test_clutter_inside_the_robots_box_still_refutes(arm_moving: Dataset, fitter: PoseFitter,
-                                                      profile) -> None:
+                                                      profile, joints_sent: bool) -> None:
     """A nearer return inside the box is something where the robot would stand (a cabinet
     round the model): it counts against coverage, as before."""
     for fid in arm_moving.ids[:4]:
@@ -203,9 +204,9 @@ def test_clutter_inside_the_robots_box_still_refutes(arm_moving: Dataset, fitter
         out = pts.copy()
         r = np.linalg.norm(pts[robot], axis=1)
         out[robot] *= ((r - 0.15) / r)[:, None]
-        P, N, arm = fitter._model(joints)[0]
-        fit = fitter._verify(out, fitter._crop(out, T_true), P, N, T_true, joints,
-                             np.eye(4), arm)
+        q = joints if joints_sent else None
+        P, N, arm = fitter._model(q)[0]
+        fit = fitter._verify(out, fitter._crop(out, T_true), P, N, T_true, q, np.eye(4), arm)
         # Counted, not hidden: the rays stay measured and not on the surface.
         assert fit.hidden < 0.2 * fit.visible, (fid, fit.hidden, fit.visible)
         assert not fit.verified and fit.coverage < 0.3, (fid, fit.coverage, fit.hidden)
@@ -332,3 +333,16 @@ def test_pooled_evaluations_equal_evaluating_the_datasets_together(arm_moving: D
         assert a.pos_err_median_m == pytest.approx(b.pos_err_median_m)
     assert both.fp_verified_frames == pooled.fp_verified_frames
     assert pooled.detector.empty_frames == parts[1].detector.empty_frames
+
+
+def test_the_server_verifies_with_its_occluder_setting() -> None:
+    """``ROBOCAL_VERIFY_OCCLUDERS_HIDE`` reaches the fitter the worker verifies with."""
+    from robocal.server.metrics import Metrics
+    from robocal.server.service import Service
+    from robocal.server.settings import Settings
+
+    for hide in (False, True):
+        svc = Service(Settings(device="cpu", verify_occluders_hide=hide,
+                               keep_freed_memory=False), Metrics())
+        svc._load_model()
+        assert svc.fitter.cfg.occluders_hide is hide
