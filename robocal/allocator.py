@@ -5,10 +5,10 @@ returns them with ``munmap``, and trims the heap's top back to the system when m
 128 kB is free there. The detector allocates and frees the same few megabytes of tensors
 every frame (a 12k-point cloud's features are 1.5 to 6 MB each), so each frame faults its
 pages in again. Keeping freed memory in the process (``keep_freed_memory``) made a full
-long-throw frame 8 to 13 % faster at p50 on this project's machine, and the server answer
-45 to 52 % more frames under load (docs/benchmarks.md), at the cost of RSS staying at its
-high-water mark. The training recipes' ``GLIBC_TUNABLES`` set similar thresholds (and huge
-pages) from the environment, before the process starts.
+long-throw frame 8 to 13 % faster at p50 on this project's machine in a quiet window (a
+noisy one later showed no ranking either way: docs/benchmarks.md), at the cost of RSS
+staying at its high-water mark. The training recipes' ``GLIBC_TUNABLES`` set similar
+thresholds (and huge pages) from the environment, before the process starts.
 """
 
 from __future__ import annotations

@@ -55,7 +55,8 @@ class Settings(BaseSettings):
     decode_workers: int = Field(2, ge=1, description="Threads that decode and prepare frames.")
     keep_freed_memory: bool = Field(
         True, description="Ask glibc to keep freed memory for reuse (robocal/allocator.py): "
-                          "8 to 13 % faster per frame, RSS at its high-water mark.")
+                          "8 to 13 % faster per frame where measured, RSS at its "
+                          "high-water mark.")
 
     # Calibration fusion (server/calibration.py).
     calibration_window: int = Field(300, ge=1, description="Frames a session's fusion keeps.")
