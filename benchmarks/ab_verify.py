@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-from robocal.geometry.boxes import box_from_T
 from robocal.model.detector import Detector
 from robocal.model.evaluate import (
     FrameResult,
@@ -29,6 +28,7 @@ from robocal.model.evaluate import (
     _scored_frames,
     compute_metrics,
     json_safe,
+    verified_result,
 )
 from robocal.model.refine import FitConfig, PoseFitter
 from robocal.model.robot_model import load_robot_model
@@ -58,15 +58,10 @@ def main() -> None:
         joints = label.extra.get("joints") if args.joints else None
         for name, fitter in fitters.items():
             t0 = time.process_time()
-            fits = [fitter.fit(sample.points, d.T_upright_base, joints) for d in dets[:3]]
+            kept = verified_result(fitter, prof.box_center_base, sample, dets, res, joints, 3)
             cpu_ms[name].append(1000 * (time.process_time() - t0))
-            kept = [(d, f) for d, f in zip(dets, fits, strict=False) if f.verified]
-            boxes = [box_from_T(f.T_upright_base, prof.box_center_base, d.box[3:6])
-                     for d, f in kept]
-            fp[name] += bool(len(sample.boxes) == 0 and kept)
-            verified[name].append(FrameResult(
-                boxes=np.array(boxes).reshape(-1, 7), scores=np.array([d.score for d, _ in kept]),
-                gt=sample.boxes, gt_hard=res.gt_hard))
+            fp[name] += bool(len(sample.boxes) == 0 and len(kept.boxes))
+            verified[name].append(kept)
     cb = prof.box_center_base
     m = compute_metrics(raw, cb)
     out: dict = {"data": [str(d) for d in args.data], "joints": args.joints,

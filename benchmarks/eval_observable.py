@@ -18,30 +18,31 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from robocal.geometry.boxes import T_from_box
 from robocal.geometry.transforms import inv_T, transform_points
-from robocal.geometry.upright import T_world_upright
-from robocal.model.dataset import Dataset, DepthFrame, Sample
+from robocal.model.dataset import Dataset, DepthFrame, Label, Sample
 from robocal.model.detector import Detector
 from robocal.model.evaluate import _scored_dataset, compute_metrics, json_safe
 
 PLATE_M = 0.42  # above the Husky's highest point (0.391 m): only the arm stands there
 
 
-def above_plate(ds: Dataset, frame: DepthFrame, sample: Sample, center_base: np.ndarray) -> int:
+def above_plate(ds: Dataset, frame: DepthFrame, label: Label, sample: Sample,
+                center_base: np.ndarray) -> int:
     """The robot's rendered pixels more than PLATE_M above the floor, in its base frame."""
     if frame.robot_mask is None:
         raise ValueError(f"{ds.root}: frame {frame.id} has no robot_mask (not rendered?)")
-    # The robot's pixels through the sensor, as the detector gets them (its range limits).
-    cam = ds.sensor.points(np.where(frame.robot_mask, frame.depth, 0).astype(frame.depth.dtype))
-    T_wu = T_world_upright(frame.T_world_camera, ds.world_up)
-    up = transform_points(inv_T(T_wu) @ frame.T_world_camera, cam)
-    T = T_from_box(sample.boxes[0], center_base)
-    return int((((up - T[:3, 3]) @ T[:3, :3])[:, 2] > PLATE_M).sum())
+    # The robot's pixels alone, through the sensor and into the upright frame as the detector
+    # gets them (its range limits).
+    depth = np.where(frame.robot_mask, frame.depth, 0).astype(frame.depth.dtype)
+    p_upright = ds.sample(frame.id, frame=replace(frame, depth=depth), label=label).points
+    p_base = transform_points(inv_T(T_from_box(sample.boxes[0], center_base)), p_upright)
+    return int((p_base[:, 2] > PLATE_M).sum())
 
 
 def main() -> None:
@@ -58,11 +59,11 @@ def main() -> None:
     for root in args.data:
         ds = Dataset(root)
         usable = [f for f in ds.ids if (lab := ds.label(f)) is not None and lab.usable]
-        for fid, (_, sample, _, res) in zip(usable, _scored_dataset(det, ds, 100, None),
-                                            strict=True):
+        for fid, (label, sample, _, res) in zip(usable, _scored_dataset(det, ds, 100, None),
+                                                strict=True):
             if len(sample.boxes) != 1:
                 continue
-            n = above_plate(ds, ds.frame(fid), sample, cb)
+            n = above_plate(ds, ds.frame(fid), label, sample, cb)
             counts.append(n)
             groups["heading observable" if n >= args.min_points else "base only"].append(res)
     out = {"data": [str(d) for d in args.data], "checkpoint": str(args.checkpoint or "shipped"),

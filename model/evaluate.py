@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robocal.geometry.boxes import box_iou_3d, points_in_box, yaw_error
+from robocal.geometry.boxes import box_from_T, box_iou_3d, points_in_box, yaw_error
 from robocal.model.dataset import Dataset
 
 FLIP_DEG = 90.0
@@ -324,7 +324,6 @@ def evaluate_fit(data: DataRoots, checkpoint: str | Path | None = None, device: 
     ``joints``: give the fit the arm's joint positions the frame was rendered with (a label's
     ``extra["joints"]``, what a client sends as ``joints``); otherwise the arm is unknown.
     """
-    from robocal.geometry.boxes import box_from_T
     from robocal.model.detector import Detector
     from robocal.model.refine import PoseFitter
     from robocal.model.robot_model import load_robot_model
@@ -338,17 +337,25 @@ def evaluate_fit(data: DataRoots, checkpoint: str | Path | None = None, device: 
                                                    progress):
         q = label.extra.get("joints") if joints else None
         t0 = time.perf_counter()
-        fits = [fitter.fit(sample.points, d.T_upright_base, q) for d in dets[:top_k]]
+        kept = verified_result(fitter, prof.box_center_base, sample, dets, res, q, top_k)
         fit_ms.append(1000 * (time.perf_counter() - t0))
-        vboxes = [box_from_T(f.T_upright_base, prof.box_center_base, d.box[3:6])
-                  for d, f in zip(dets, fits, strict=False) if f.verified]
-        vscores = [d.score for d, f in zip(dets, fits, strict=False) if f.verified]
-        if len(sample.boxes) == 0 and vboxes:
-            fp_verified += 1
+        fp_verified += bool(len(sample.boxes) == 0 and len(kept.boxes))
         raw.append(res)
-        ver.append(FrameResult(boxes=np.array(vboxes).reshape(-1, 7), scores=np.array(vscores),
-                               gt=sample.boxes, gt_hard=res.gt_hard))
+        ver.append(kept)
     return _fit_evaluation(raw, ver, fit_ms, fp_verified, joints, prof.box_center_base)
+
+
+def verified_result(fitter, center_base: np.ndarray, sample, dets: list, res: FrameResult,
+                    joints: dict | None, top_k: int) -> FrameResult:
+    """The frame's detections that refinement + verification keep (``fitter``, a
+    model.refine.PoseFitter, on the best ``top_k``), at their refined poses, against the same
+    truth as the detector's FrameResult ``res``."""
+    fits = [fitter.fit(sample.points, d.T_upright_base, joints) for d in dets[:top_k]]
+    kept = [(d, f) for d, f in zip(dets, fits, strict=False) if f.verified]
+    return FrameResult(
+        boxes=np.array([box_from_T(f.T_upright_base, center_base, d.box[3:6])
+                        for d, f in kept]).reshape(-1, 7),
+        scores=np.array([d.score for d, _ in kept]), gt=sample.boxes, gt_hard=res.gt_hard)
 
 
 def _fit_evaluation(raw: list[FrameResult], ver: list[FrameResult], fit_ms: list[float],

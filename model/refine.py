@@ -187,15 +187,30 @@ class _RangeImage:
     def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points q (M,3, upright) -> measured minus model range along each one's ray (M,),
         and whether that ray has a measurement (M,) bool (outside the window: none)."""
+        diff, hit, _ = self.look(q, near=False)
+        return diff, hit
+
+    def look(self, q: np.ndarray, near: bool = True
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``lookup``'s two, and (near) (M,) bool: the cell of q's ray or one of its 8
+        neighbours has a return; one projection of q for all three."""
         rq = np.linalg.norm(q, axis=1)
-        c, ok = self._cells(q, rq)
+        gq = (q / np.maximum(rq, 1e-12)[:, None]) @ self.B
+        ok = gq[:, 2] > 1e-6
+        uv = gq[:, :2] / np.where(ok, gq[:, 2], 1.0)[:, None]
+        c = np.floor((uv - self.lo) / self.cell).astype(np.int64)
+        ok &= (c >= 0).all(axis=1) & (c < self.shape).all(axis=1)
         seen = np.full(len(q), np.inf)
         seen[ok] = self.range[c[ok, 0] * self.shape[1] + c[ok, 1]]
         hit = np.isfinite(seen)
-        return np.where(hit, seen - rq, 0.0), hit
+        by = None
+        if near:
+            by = np.zeros(len(q), dtype=bool)
+            by[ok] = self._near_mask()[c[ok, 0], c[ok, 1]]
+        return np.where(hit, seen - rq, 0.0), hit, by
 
-    def near_hit(self, q: np.ndarray) -> np.ndarray:
-        """(M,) bool: the cell of q's ray or one of its 8 neighbours has a return."""
+    def _near_mask(self) -> np.ndarray:
+        """(shape) bool: cells with a return in them or in one of their 8 neighbours."""
         if self._near is None:
             has = np.isfinite(self.range).reshape(self.shape)
             pad = np.pad(has, 1)
@@ -204,19 +219,7 @@ class _RangeImage:
             for dy in (0, 1, 2):
                 for dx in (0, 1, 2):
                     self._near |= pad[dy:dy + h, dx:dx + w]
-        c, ok = self._cells(q, np.linalg.norm(q, axis=1))
-        out = np.zeros(len(q), dtype=bool)
-        out[ok] = self._near[c[ok, 0], c[ok, 1]]
-        return out
-
-    def _cells(self, q: np.ndarray, rq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(M,2) cell indices of points q's rays, and (M,) whether they are in the window."""
-        gq = (q / np.maximum(rq, 1e-12)[:, None]) @ self.B
-        ok = gq[:, 2] > 1e-6
-        uv = gq[:, :2] / np.where(ok, gq[:, 2], 1.0)[:, None]
-        c = np.floor((uv - self.lo) / self.cell).astype(np.int64)
-        ok &= (c >= 0).all(axis=1) & (c < self.shape).all(axis=1)
-        return c, ok
+        return self._near
 
 
 # A fit's view of the camera's rays: the range image, and the (lo, hi) box the robot fills.
@@ -299,8 +302,7 @@ class PoseFitter:
         cloud = np.asarray(cloud, dtype=np.float64).reshape(-1, 3)
         # Non-finite points, and points at the camera (a points frame's invalid pixels sent
         # as zeros): no ray to judge along.
-        cloud = cloud[np.isfinite(cloud).all(axis=1)]
-        cloud = cloud[np.einsum("ij,ij->i", cloud, cloud) > 0.01]
+        cloud = cloud[np.isfinite(cloud).all(axis=1) & (np.einsum("ij,ij->i", cloud, cloud) > 0.01)]
         (P, N, arm_samples), (Pc, Nc) = self._model(joints)
         x0, y0, z0 = T_upright_base0[:3, 3]
         yaw0 = yaw_of(T_upright_base0[:3, :3])
@@ -428,9 +430,9 @@ class PoseFitter:
         robot's box. The box grows with the correspondence distance ``d_max``: a pose that
         far off still has the robot's own front face within it."""
         rays, lo, hi = sight
-        diff, hit = rays.lookup(Pw)
+        diff, hit, by = rays.look(Pw)
         margin = max(self.cfg.occluder_margin_m, d_max)
-        return rays.near_hit(Pw) & ~self._occluded(Pw, diff, hit, R, t, lo, hi, margin)
+        return by & ~self._occluded(Pw, diff, hit, R, t, lo, hi, margin)
 
     def _occluded(self, q: np.ndarray, diff: np.ndarray, hit: np.ndarray, R: np.ndarray,
                   t: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin: float) -> np.ndarray:
@@ -443,8 +445,7 @@ class PoseFitter:
             # The nearer return itself, on the model point's ray, in the base frame.
             r = np.linalg.norm(q[front], axis=1)
             local = (q[front] * ((r + diff[front]) / r)[:, None] - t) @ R
-            m = margin
-            inside = (local >= lo - m).all(axis=1) & (local <= hi + m).all(axis=1)
+            inside = (local >= lo - margin).all(axis=1) & (local <= hi + margin).all(axis=1)
             out[front[~inside]] = True
         return out
 
