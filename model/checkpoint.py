@@ -175,19 +175,68 @@ def _stack_head(ckpt: dict[str, Any], path: str | Path, then: str | Path) -> Non
         **meta_b.get("roi", {}), "roi_saved_at": meta_b.get("roi_saved_at"), "from": str(then)}}
 
 
+# Config fields that only say how inference runs a first stage (its thresholds, NMS and
+# subsample): a graft takes the heads' checkpoint's, the ones its cascade was selected with.
+_FIRST_STAGE_INFERENCE_FIELDS = ("score_threshold", "nms_iou", "nms_pre_max", "infer_seed",
+                                 "infer_points")
+
+
+def _graft_heads(ckpt: dict[str, Any], path: str | Path, heads_from: str | Path) -> None:
+    """Put ``heads_from``'s second stage (its head, and its second head if it has one) on
+    ``ckpt``'s first stage, in place: a first stage retrained after its heads were.
+
+    The heads crop the whole cloud around the boxes they are given, so they do not read the
+    first stage's features and run on any first stage of the same shape; their crop is in
+    the floor's frame, so every setting that shapes the first stage or its floor must match.
+    ``ckpt`` must be a first stage alone, ``heads_from`` a second stage."""
+    other = read_checkpoint(heads_from)
+    try:
+        a, b = VoteNetConfig.from_dict(ckpt["config"]), VoteNetConfig.from_dict(other["config"])
+    except ValueError as e:
+        raise UsageError(f"{path} or {heads_from}: {e}") from e
+    if a.roi:
+        raise UsageError(f"{path}: already has a second stage; graft onto a first stage alone")
+    if not b.roi:
+        raise UsageError(f"{heads_from}: no second stage to graft")
+    da, db = a.to_dict(), b.to_dict()
+    diff = [k for k in da if not k.startswith("roi") and k not in _FIRST_STAGE_INFERENCE_FIELDS
+            and da[k] != db.get(k)]
+    if ckpt.get("profile") != other.get("profile"):
+        diff.append("profile")
+    first_a = ckpt["model"]
+    first_b = {k: v for k, v in other["model"].items() if not k.startswith(("roi.", "roi2."))}
+    if not diff and (first_a.keys() != first_b.keys() or any(
+            v.shape != first_b[k].shape for k, v in first_a.items())):
+        diff.append("the first stage's tensors")
+    if diff:
+        raise UsageError(f"{heads_from}'s heads cannot go on {path}: they differ in {diff}")
+    ckpt["model"] = {**first_a, **{k: v for k, v in other["model"].items()
+                                   if k.startswith(("roi.", "roi2."))}}
+    ckpt["config"] = db
+    meta_b = other.get("meta", {})
+    ckpt["meta"] = {**ckpt.get("meta", {}), "heads_from": str(heads_from),
+                    **{k: meta_b[k] for k in ("roi", "roi_saved_at", "roi2") if k in meta_b}}
+
+
 def export_weights(checkpoint: str | Path, out: str | Path,
                    inference: dict[str, Any] | None = None,
-                   then: str | Path | None = None) -> Path:
+                   then: str | Path | None = None,
+                   heads_from: str | Path | None = None) -> Path:
     """Strip a training checkpoint to what inference needs (no optimiser state): to ship.
 
     inference: INFERENCE_FIELDS to set in the exported config (UsageError for others, or for
     a second-stage field on weights without a second stage). then: a checkpoint whose head
-    becomes the second head (_stack_head)."""
+    becomes the second head (_stack_head). heads_from: a checkpoint whose second stage goes
+    on this first stage (_graft_heads)."""
     ckpt = read_checkpoint(checkpoint)
     for k in TRAINING_ONLY_KEYS:
         ckpt.pop(k, None)
+    if then is not None and heads_from is not None:
+        raise UsageError("--then and --heads-from: one at a time (graft a cascade whole)")
     if then is not None:
         _stack_head(ckpt, checkpoint, then)
+    if heads_from is not None:
+        _graft_heads(ckpt, checkpoint, heads_from)
     for k, v in (inference or {}).items():
         if k not in INFERENCE_FIELDS:
             raise UsageError(f"{k}: not an inference setting (one of {list(INFERENCE_FIELDS)})")

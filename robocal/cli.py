@@ -611,12 +611,15 @@ def export(
     then: Annotated[Path | None, typer.Option(
         help="A checkpoint on the same first stage whose head runs after this one's, once, "
              "on its boxes (a cascade: version 4 is v4's head, then version 3's).")] = None,
+    heads_from: Annotated[Path | None, typer.Option(
+        help="Weights whose second stage (heads) goes on this first stage: a first stage "
+             "retrained under heads trained before it.")] = None,
 ) -> None:
     """Strip a training checkpoint to inference weights (what model/weights/ ships)."""
     from robocal.model.checkpoint import export_weights  # UsageError for a bad checkpoint
 
     inference = {} if roi_turns is None else {"roi_turns": roi_turns}
-    path = export_weights(checkpoint, out, inference, then=then)
+    path = export_weights(checkpoint, out, inference, then=then, heads_from=heads_from)
     typer.echo(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")
 
 

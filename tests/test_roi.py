@@ -816,6 +816,51 @@ def test_export_then_stacks_a_head_on_the_same_first_stage(
         train_roi(roi_run.crops, out, tmp_path / "c", rcfg0, log=lambda _: None)
 
 
+def test_export_heads_from_grafts_the_shipped_heads_onto_a_first_stage(tmp_path: Path) -> None:
+    """Version 4 is version 2's first stage under two heads, so grafting version 4's heads
+    onto version 2 must give version 4 back, tensor for tensor and setting for setting."""
+    from tests.test_cli import assert_usage_error, robocal
+
+    v2 = DEFAULT_WEIGHTS.with_name("husky_iiwa-v2.pt")
+    out = tmp_path / "graft.pt"
+    res = robocal("export", str(v2), str(out), "--heads-from", str(DEFAULT_WEIGHTS))
+    assert res.returncode == 0, res.stderr
+    got, v4 = read_checkpoint(out), read_checkpoint(DEFAULT_WEIGHTS)
+    assert got["config"] == v4["config"]
+    assert got["model"].keys() == v4["model"].keys()
+    for k, v in v4["model"].items():
+        assert torch.equal(got["model"][k], v), k
+    assert got["meta"]["heads_from"] == str(DEFAULT_WEIGHTS)
+    assert got["meta"]["roi2"] == v4["meta"]["roi2"]
+    # The first stage's tensors are the graft's own: a changed one stays changed.
+    moved = read_checkpoint(v2)
+    k0 = next(iter(moved["model"]))
+    moved["model"][k0] = moved["model"][k0] + 1
+    torch.save(moved, tmp_path / "moved.pt")
+    export_weights(tmp_path / "moved.pt", out, heads_from=DEFAULT_WEIGHTS)
+    assert torch.equal(read_checkpoint(out)["model"][k0], moved["model"][k0])
+    # Refused, nothing written: onto a second stage, from a first stage alone, another floor,
+    # another backbone, both --then and --heads-from.
+    bad = tmp_path / "x.pt"
+    for src, heads, why in ((DEFAULT_WEIGHTS, DEFAULT_WEIGHTS, "already has a second stage"),
+                            (v2, v2, "no second stage to graft")):
+        assert_usage_error(robocal("export", str(src), str(bad), "--heads-from", str(heads)),
+                           why)
+    floor = read_checkpoint(v2)
+    floor["config"]["floor_percentile"] = 5.0
+    torch.save(floor, tmp_path / "floor.pt")
+    with pytest.raises(UsageError, match=r"differ in \['floor_percentile'\]"):
+        export_weights(tmp_path / "floor.pt", bad, heads_from=DEFAULT_WEIGHTS)
+    wide = read_checkpoint(v2)
+    wide["model"][k0] = torch.zeros(wide["model"][k0].shape[0] + 1, *wide["model"][k0].shape[1:])
+    torch.save(wide, tmp_path / "wide.pt")
+    with pytest.raises(UsageError, match="the first stage's tensors"):
+        export_weights(tmp_path / "wide.pt", bad, heads_from=DEFAULT_WEIGHTS)
+    with pytest.raises(UsageError, match="one at a time"):
+        export_weights(v2, bad, then=DEFAULT_WEIGHTS, heads_from=DEFAULT_WEIGHTS)
+    assert not bad.exists()
+
+
 def test_train_roi_ignores_build_crops_temporary_files(roi_run: RoiRun, tmp_path: Path) -> None:
     crops = tmp_path / "crops"
     crops.mkdir()
