@@ -35,6 +35,8 @@ class FrameRecord:
     T_fused: np.ndarray | None = None
     fused_frames: int = 0
     fused_inliers: int = 0
+    fused_sigma_t_m: float | None = None  # the server's one-sigma claims for T_fused
+    fused_sigma_yaw_deg: float | None = None
     server_ms: float | None = None  # the server's total_ms
     dropped: int = 0  # frames replaced before this answer (the result's ``dropped``)
     error: str | None = None  # an error message for this frame: "code: message"
@@ -78,6 +80,8 @@ class FrameRecord:
         if cal.fused is not None and cal.fused.T_map_world is not None:  # absent: searching
             self.T_fused = T_from_list(cal.fused.T_map_world)
             self.fused_frames, self.fused_inliers = cal.fused.frames, cal.fused.inliers
+            self.fused_sigma_t_m = cal.fused.sigma_t_m
+            self.fused_sigma_yaw_deg = cal.fused.sigma_yaw_deg
             if truth is not None:
                 self.fused_err = calibration_error(self.T_fused, truth.T_map_world,
                                                    truth.robot_in_map)

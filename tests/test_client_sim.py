@@ -223,6 +223,32 @@ def test_summary_counts_rates_latency_and_the_verdict() -> None:
     assert not fused_verdict(recs[:1]).passed
 
 
+def test_a_record_keeps_the_fused_estimate_and_its_sigma() -> None:
+    """What the server says of its fused T_map_world, scored against the truth at the robot."""
+    T_true = make_T(rot_z(0.3), [1.0, 2.0, 0.0])
+    T_fused = make_T(rot_z(0.3), [1.0, 2.003, 0.0])  # 3 mm off
+    truth = Truth(T_map_world=T_true, T_map_base=make_T(np.eye(3), [4.0, 0.0, 0.0]))
+    rec = FrameRecord(seq=0, t=0.0, sequence="s", nominal_at=0.0, sent_at=0.0, bytes=1,
+                      encode_ms=0.0, truth=truth)
+    fused = {"T_map_world": T_fused.reshape(-1).tolist(), "status": "locked", "frames": 12,
+             "inliers": 11, "sigma_t_m": 0.008, "sigma_yaw_deg": 0.2}
+    rec.apply(Result.model_validate({
+        "seq": 0, "t": 0.0, "detections": [], "calibration": {"fused": fused},
+        "timing": {"queue_ms": 0, "decode_ms": 0, "detect_ms": 0, "total_ms": 1}}), 1.0)
+    assert rec.fused_status == "locked" and (rec.fused_frames, rec.fused_inliers) == (12, 11)
+    assert (rec.fused_sigma_t_m, rec.fused_sigma_yaw_deg) == (0.008, 0.2)
+    assert rec.fused_err.at_robot_m == pytest.approx(0.003, abs=1e-9)
+    # Searching: no estimate, no sigma.
+    rec2 = FrameRecord(seq=1, t=0.0, sequence="s", nominal_at=0.0, sent_at=0.0, bytes=1,
+                       encode_ms=0.0, truth=truth)
+    rec2.apply(Result.model_validate({
+        "seq": 1, "t": 0.0, "detections": [],
+        "calibration": {"fused": {"status": "searching", "frames": 1, "inliers": 1,
+                                  "sigma_t_m": 1.0, "sigma_yaw_deg": 10.0}},
+        "timing": {"queue_ms": 0, "decode_ms": 0, "detect_ms": 0, "total_ms": 1}}), 1.0)
+    assert rec2.fused_err is None and rec2.fused_sigma_t_m is None
+
+
 # -- against a real server ----------------------------------------------------------------------
 
 
