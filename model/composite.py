@@ -11,7 +11,10 @@ differ), each under ``OUT/<name>/``:
   than the robot hide it) and given Kinect-like noise, labelled with its true box.
 
 The split between training and held-out frames is fixed (``SPLITS``, docs/real-data.md), so
-that a held-out frame can never leak into training through a different seed or option.
+that a held-out frame can never leak into training through a different seed or option. The
+training frames split once more, for a run that selects on real frames it did not train on:
+``train-fit`` and ``train-val`` (the last stretch of each training recording, HRT1's second
+task) are disjoint and together are ``train``.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from robocal.model.profiles import RobotProfile, load_profile
 
 GENERATOR_VERSION = "composite-1"
 WORLD_UP = (0.0, 1.0, 0.0)  # the datasets' world is y up, like synth's (and HoloLens's)
-SPLIT_NAMES = ("train", "heldout")
+SPLIT_NAMES = ("train", "heldout", "train-fit", "train-val")
 KINDS = ("negatives", "composites")
 
 TUM_ATTRIBUTION = ("TUM RGB-D benchmark, CC BY 4.0: J. Sturm, N. Engelhard, F. Endres, "
@@ -49,12 +52,21 @@ class Source:
     licence: str
     # frame indices per split, from the file's length and its ``names``
     select: Callable[[int, np.ndarray | None], dict[str, list[int]]]
-    splits: tuple[str, ...] = ("train", "heldout")  # those it has frames in
+    splits: tuple[str, ...] = SPLIT_NAMES  # those it has frames in
 
 
-def _ranges(train: range, heldout: range) -> Callable[[int, np.ndarray | None], dict]:
+def _with_val(train: list[int], heldout: list[int], val: set[int]) -> dict[str, list[int]]:
+    return {"train": train, "heldout": heldout,
+            "train-fit": [i for i in train if i not in val],
+            "train-val": [i for i in train if i in val]}
+
+
+def _ranges(train: range, heldout: range, val: range
+            ) -> Callable[[int, np.ndarray | None], dict]:
+    """val: the stretch of train kept back for validation (its end: one piece, as held-out
+    stretches are, so that it is not interleaved with near-duplicates it trained on)."""
     def select(n: int, names: np.ndarray | None) -> dict[str, list[int]]:
-        return {"train": [i for i in train if i < n], "heldout": [i for i in heldout if i < n]}
+        return _with_val([i for i in train if i < n], [i for i in heldout if i < n], set(val))
     return select
 
 
@@ -62,19 +74,20 @@ def _hrt1(n: int, names: np.ndarray | None) -> dict[str, list[int]]:
     # By task, never by frame: frames of one task are near-duplicates (4 s of one scene).
     assert names is not None
     task = [str(s).split("/")[0] for s in names]
-    return {"train": [i for i, t in enumerate(task) if t in ("task_1_4s", "task_2_4s")],
-            "heldout": [i for i, t in enumerate(task) if t == "task_3_4s"]}
+    return _with_val([i for i, t in enumerate(task) if t in ("task_1_4s", "task_2_4s")],
+                     [i for i, t in enumerate(task) if t == "task_3_4s"],
+                     {i for i, t in enumerate(task) if t == "task_2_4s"})
 
 
 def _heldout_only(n: int, names: np.ndarray | None) -> dict[str, list[int]]:
-    return {"train": [], "heldout": list(range(n))}
+    return _with_val([], list(range(n)), set())
 
 
 SPLITS: tuple[Source, ...] = (
     Source("tum_fr1_xyz", "tum_fr1_xyz.npz", TUM_ATTRIBUTION,
-           _ranges(range(0, 100), range(100, 160))),
+           _ranges(range(0, 100), range(100, 160), val=range(80, 100))),
     Source("tum_fr1_plant", "tum_fr1_plant.npz", TUM_ATTRIBUTION,
-           _ranges(range(0, 26), range(26, 42))),
+           _ranges(range(0, 26), range(26, 42), val=range(20, 26))),
     Source("hrt1", "hrt1_fetch_head_118.npz", "MIT, IRVLUTD/HRT1", _hrt1),
     Source("tum_fr2_desk", "tum_fr2_desk_slambook_ch7.npz",
            TUM_ATTRIBUTION + "; via gaoxiang12/slambook", _heldout_only, ("heldout",)),

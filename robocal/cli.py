@@ -306,7 +306,7 @@ def synth(
     typer.echo(json.dumps(dataset_stats(out)))
 
 
-RealSplit = StrEnum("RealSplit", ["train", "heldout"])
+RealSplit = StrEnum("RealSplit", ["train", "heldout", "train-fit", "train-val"])
 RealKind = StrEnum("RealKind", ["negatives", "composites"])
 
 
@@ -317,7 +317,8 @@ def composite(
     real: Annotated[Path, typer.Option(help="The real recordings (../shared/real/README.md).")]
     = Path(__file__).parents[1] / ".." / "shared" / "real",
     split: Annotated[RealSplit, typer.Option(
-        help="train, or heldout (frames never to train on; docs/real-data.md).")]
+        help="train, or heldout (frames never to train on; docs/real-data.md); train-fit "
+             "and train-val split train once more, to select on real frames.")]
     = RealSplit.train,
     kind: Annotated[RealKind, typer.Option(
         help="negatives: the real frames as robot-free frames; composites: the robot "

@@ -174,6 +174,25 @@ def test_split_is_disjoint() -> None:
     assert all(names[i].startswith("task_3") for i in hrt["heldout"])
 
 
+def test_train_splits_once_more_into_fit_and_val() -> None:
+    names = np.array([f"task_{t}_4s/depth/{i:06d}.png" for t in (1, 2, 3) for i in range(5)])
+    for src in C.SPLITS:
+        n = 160 if src.name != "hrt1" else len(names)
+        sel = src.select(n, names)
+        fit, val = set(sel["train-fit"]), set(sel["train-val"])
+        assert not fit & val and fit | val == set(sel["train"]), src.name
+        assert not val & set(sel["heldout"]), src.name
+        if sel["train"]:  # a recording with training frames keeps some back, not all
+            assert fit and val, src.name
+    # One stretch at each recording's end of train, never interleaved; HRT1 by task.
+    xyz = C.SPLITS[0].select(160, None)
+    assert xyz["train-val"] == list(range(80, 100))
+    assert C.SPLITS[1].select(42, None)["train-val"] == list(range(20, 26))
+    hrt = C.SPLITS[2].select(len(names), names)
+    assert all(names[i].startswith("task_2") for i in hrt["train-val"])
+    assert all(names[i].startswith("task_1") for i in hrt["train-fit"])
+
+
 def test_bad_input(real_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown split"):
         C.write_real_negatives(tmp_path / "x", real_dir, "test")
