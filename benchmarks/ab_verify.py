@@ -24,10 +24,9 @@ import numpy as np
 from robocal.model.detector import Detector
 from robocal.model.evaluate import (
     FrameResult,
-    _datasets,
-    _scored_frames,
     compute_metrics,
     json_safe,
+    scored_frames,
     verified_result,
 )
 from robocal.model.refine import FitConfig, PoseFitter
@@ -53,7 +52,7 @@ def main() -> None:
     cpu_ms: dict[str, list[float]] = {name: [] for name in RULES}
     fp = dict.fromkeys(RULES, 0)
     raw = []
-    for label, sample, dets, res in _scored_frames(det, _datasets(args.data), 100, args.limit):
+    for label, sample, dets, res in scored_frames(det, args.data, 100, args.limit):
         raw.append(res)
         joints = label.extra.get("joints") if args.joints else None
         for name, fitter in fitters.items():

@@ -27,7 +27,7 @@ from robocal.geometry.boxes import T_from_box
 from robocal.geometry.transforms import inv_T, transform_points
 from robocal.model.dataset import Dataset, DepthFrame, Label, Sample
 from robocal.model.detector import Detector
-from robocal.model.evaluate import _scored_dataset, compute_metrics, json_safe
+from robocal.model.evaluate import compute_metrics, json_safe, scored_dataset
 
 PLATE_M = 0.42  # above the Husky's highest point (0.391 m): only the arm stands there
 
@@ -59,7 +59,7 @@ def main() -> None:
     for root in args.data:
         ds = Dataset(root)
         usable = [f for f in ds.ids if (lab := ds.label(f)) is not None and lab.usable]
-        for fid, (label, sample, _, res) in zip(usable, _scored_dataset(det, ds, 100, None),
+        for fid, (label, sample, _, res) in zip(usable, scored_dataset(det, ds, 100, None),
                                                 strict=True):
             if len(sample.boxes) != 1:
                 continue

@@ -88,11 +88,12 @@ def sigma_check(rows: list[dict]) -> dict:
     out: dict = {"sessions": len(rows)}
     for key, err, sig in (("t", "at_robot_m", "sigma_t_m"), ("yaw", "angle_deg", "sigma_yaw_deg")):
         r = np.array([x[err] / x[sig] for x in rows if x.get(sig)])
-        out[key] = {"within_1": float(np.mean(r <= 1)) if len(r) else None,
-                    "within_2": float(np.mean(r <= 2)) if len(r) else None,
-                    "within_3": float(np.mean(r <= 3)) if len(r) else None,
-                    "ratio_median": float(np.median(r)) if len(r) else None,
-                    "ratio_max": float(r.max()) if len(r) else None}
+        if not len(r):
+            out[key] = dict.fromkeys(("within_1", "within_2", "within_3", "ratio_median",
+                                      "ratio_max"))
+            continue
+        out[key] = {**{f"within_{k}": float(np.mean(r <= k)) for k in (1, 2, 3)},
+                    "ratio_median": float(np.median(r)), "ratio_max": float(r.max())}
     return out
 
 

@@ -138,6 +138,11 @@ INFERENCE_FIELDS = ("roi_turns",)
 _OWN_HEAD_FIELDS = ("roi_groups", "roi_proposals", "roi_score", "roi_turns", "roi_iters")
 
 
+def _first_stage(state: dict[str, Any]) -> dict[str, Any]:
+    """A state_dict's first-stage tensors: all but the heads' (roi., roi2.)."""
+    return {k: v for k, v in state.items() if not k.startswith(("roi.", "roi2."))}
+
+
 def _stack_head(ckpt: dict[str, Any], path: str | Path, then: str | Path) -> None:
     """Put ``then``'s head after ``ckpt``'s as its second head (cfg.roi2), in place. Both must
     be second stages on the same first stage with the same settings (_OWN_HEAD_FIELDS apart),
@@ -161,8 +166,7 @@ def _stack_head(ckpt: dict[str, Any], path: str | Path, then: str | Path) -> Non
     diff = [k for k in da if k not in _OWN_HEAD_FIELDS and da[k] != db.get(k)]
     if ckpt.get("profile") != other.get("profile"):
         diff.append("profile")
-    first_a = {k: v for k, v in ckpt["model"].items() if not k.startswith("roi.")}
-    first_b = {k: v for k, v in other["model"].items() if not k.startswith("roi.")}
+    first_a, first_b = _first_stage(ckpt["model"]), _first_stage(other["model"])
     if diff or first_a.keys() != first_b.keys() or any(
             not torch.equal(v, first_b[k]) for k, v in first_a.items()):
         why = f"their settings differ in {diff}" if diff else "their first stages differ"
@@ -203,15 +207,14 @@ def _graft_heads(ckpt: dict[str, Any], path: str | Path, heads_from: str | Path)
             and da[k] != db.get(k)]
     if ckpt.get("profile") != other.get("profile"):
         diff.append("profile")
-    first_a = ckpt["model"]
-    first_b = {k: v for k, v in other["model"].items() if not k.startswith(("roi.", "roi2."))}
-    if not diff and (first_a.keys() != first_b.keys() or any(
-            v.shape != first_b[k].shape for k, v in first_a.items())):
+    first_a, first_b = ckpt["model"], _first_stage(other["model"])
+    if first_a.keys() != first_b.keys() or any(
+            v.shape != first_b[k].shape for k, v in first_a.items()):
         diff.append("the first stage's tensors")
     if diff:
         raise UsageError(f"{heads_from}'s heads cannot go on {path}: they differ in {diff}")
-    ckpt["model"] = {**first_a, **{k: v for k, v in other["model"].items()
-                                   if k.startswith(("roi.", "roi2."))}}
+    heads = {k: v for k, v in other["model"].items() if k not in first_b}
+    ckpt["model"] = {**first_a, **heads}
     ckpt["config"] = db
     meta_b = other.get("meta", {})
     ckpt["meta"] = {**ckpt.get("meta", {}), "heads_from": str(heads_from),

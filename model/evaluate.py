@@ -18,11 +18,16 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from robocal.geometry.boxes import box_from_T, box_iou_3d, points_in_box, yaw_error
-from robocal.model.dataset import Dataset
+from robocal.model.dataset import Dataset, Sample
+
+if TYPE_CHECKING:  # imported where used: evaluating the detector alone needs no fitter
+    from robocal.model.detector import Detection
+    from robocal.model.refine import PoseFitter
 
 FLIP_DEG = 90.0
 
@@ -203,16 +208,17 @@ def _datasets(data: DataRoots) -> list[Dataset]:
     return [Dataset(r) for r in roots]
 
 
-def _scored_frames(det, datasets: list[Dataset], min_points: int, limit: int | None,
-                   progress=None):
-    """Each usable frame's label, upright sample, detections and detector FrameResult.
+def scored_frames(det, data: DataRoots, min_points: int, limit: int | None, progress=None):
+    """Each usable frame's label, upright sample, detections and detector FrameResult, over
+    one dataset or several (pooled, as evaluate pools them). What a benchmark that scores the
+    detector's frames its own way starts from.
 
     limit: at most this many frames of each dataset."""
-    for ds in datasets:
-        yield from _scored_dataset(det, ds, min_points, limit, progress)
+    for ds in _datasets(data):
+        yield from scored_dataset(det, ds, min_points, limit, progress)
 
 
-def _scored_dataset(det, ds: Dataset, min_points: int, limit: int | None, progress=None):
+def scored_dataset(det, ds: Dataset, min_points: int, limit: int | None, progress=None):
     for fid in ds.ids[:limit] if limit else ds.ids:
         label = ds.label(fid)
         if label is None or not label.usable:
@@ -239,7 +245,7 @@ def evaluate(data: DataRoots, checkpoint: str | Path | None = None, device: str 
     from robocal.model.detector import Detector
 
     det = Detector.load(checkpoint, device=device)
-    results = [r for *_, r in _scored_frames(det, _datasets(data), min_points, limit, progress)]
+    results = [r for *_, r in scored_frames(det, data, min_points, limit, progress)]
     return compute_metrics(results, det.profile.box_center_base)
 
 
@@ -333,8 +339,7 @@ def evaluate_fit(data: DataRoots, checkpoint: str | Path | None = None, device: 
     fitter = PoseFitter(load_robot_model(prof), box_min=prof.box_min, box_max=prof.box_max)
     raw, ver, fit_ms = [], [], []
     fp_verified = 0
-    for label, sample, dets, res in _scored_frames(det, _datasets(data), min_points, limit,
-                                                   progress):
+    for label, sample, dets, res in scored_frames(det, data, min_points, limit, progress):
         q = label.extra.get("joints") if joints else None
         t0 = time.perf_counter()
         kept = verified_result(fitter, prof.box_center_base, sample, dets, res, q, top_k)
@@ -345,10 +350,11 @@ def evaluate_fit(data: DataRoots, checkpoint: str | Path | None = None, device: 
     return _fit_evaluation(raw, ver, fit_ms, fp_verified, joints, prof.box_center_base)
 
 
-def verified_result(fitter, center_base: np.ndarray, sample, dets: list, res: FrameResult,
-                    joints: dict | None, top_k: int) -> FrameResult:
-    """The frame's detections that refinement + verification keep (``fitter``, a
-    model.refine.PoseFitter, on the best ``top_k``), at their refined poses, against the same
+def verified_result(fitter: PoseFitter, center_base: np.ndarray, sample: Sample,
+                    dets: list[Detection], res: FrameResult, joints: dict[str, float] | None,
+                    top_k: int) -> FrameResult:
+    """The frame's detections that refinement + verification keep (``fitter`` on the best
+    ``top_k``), at their refined poses, against the same
     truth as the detector's FrameResult ``res``."""
     fits = [fitter.fit(sample.points, d.T_upright_base, joints) for d in dets[:top_k]]
     kept = [(d, f) for d, f in zip(dets, fits, strict=False) if f.verified]

@@ -143,7 +143,7 @@ class _RangeImage:
     def __init__(self, cloud: np.ndarray, B: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                  cell_rad: float) -> None:
         self.B, self.lo, self.cell = B, lo, cell_rad
-        self._near: np.ndarray | None = None  # near_hit's dilated mask, made on first use
+        self._near: np.ndarray | None = None  # _near_mask's, made on first use
         self.shape = np.ceil((hi - lo) / cell_rad).astype(np.int64) + 1
         self.range = np.full(int(self.shape[0] * self.shape[1]), np.inf)
         # Column by column: boolean masks over (N, 2) arrays cost several times more here
