@@ -1,6 +1,11 @@
 """Live frames: the synthetic renderer (model/synth.py) along a scenario's trajectories.
 
-``LiveRenderer`` renders frame k of a ``Scenario`` (client_sim/trajectory.py) in one room.
+``LiveRenderer`` renders frame k of a ``Scenario`` (client_sim/trajectory.py) in one room,
+as ``robocal synth`` renders its sets (synth-3): the full time-of-flight model (the room's
+albedos, returned power, multipath, the range cut) and, by default, the arm at work
+(``ArmMotion``), its joint positions sent with each frame as the robot's ``joint_states``
+would be (PROTOCOL.md ``joints``). What it leaves out: people (a session's minutes of walking
+would take them out of any room ``build_room`` makes) and decoys.
 ``RenderAhead`` runs it in a separate process and buffers what it renders, so the session's
 event loop keeps the sensor's clock: pybullet holds the GIL for the ~0.1 to 1 s a frame
 takes, which in-process would stall sending and receiving (and inflate measured latency).
@@ -19,11 +24,18 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from robocal.client_sim.captures import Capture, Truth
-from robocal.client_sim.trajectory import Scenario, make_scenario
+from robocal.client_sim.trajectory import ArmMotion, Scenario, make_scenario
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import make_T
 from robocal.model.profiles import RobotProfile, load_profile
-from robocal.model.synth import Scene, SequencePlan, SynthConfig, build_room, tof_artefacts
+from robocal.model.synth import (
+    Scene,
+    SequencePlan,
+    SynthConfig,
+    ToFState,
+    build_room,
+    tof_artefacts,
+)
 
 # The robot's footprint (base frame, x and y) as a few points that, each with model.synth's
 # 0.45 m camera keep-out radius, cover the whole Husky + iiwa box with a margin.
@@ -31,10 +43,15 @@ _FOOTPRINT_XY = ((-0.35, 0.0), (0.15, 0.0), (0.65, 0.0))
 _KEEP_OUT_GRID_M = 0.4  # keep-out points closer than this are merged (room building is O(n))
 
 
+def live_config() -> SynthConfig:
+    """What a live session renders by default: synth-3's rooms and sensor, the arm at work."""
+    return SynthConfig(arm="random")
+
+
 def scene_config(cfg: SynthConfig | None = None) -> SynthConfig:
-    """model.synth's randomisation, with rooms big enough for a whole session's walk (the
-    head circles up to ~5 m from the room's centre)."""
-    cfg = cfg or SynthConfig()
+    """model.synth's randomisation (default: ``live_config``), with rooms big enough for a
+    whole session's walk (the head circles up to ~5 m from the room's centre)."""
+    cfg = cfg or live_config()
     return replace(cfg, room_size_m=(max(cfg.room_size_m[0], 11.0), max(cfg.room_size_m[1], 16.0)))
 
 
@@ -72,25 +89,42 @@ def build_scenario_room(scene: Scene, scenario: Scenario, rng: np.random.Generat
 
 
 class LiveRenderer:
-    """Renders a scenario's frames, in order or not, in one room."""
+    """Renders a scenario's frames, in order or not, in one room.
+
+    ``send_joints``: each capture carries the arm's joint positions (what a robot with an arm
+    publishes); without them the server takes the arm as unknown."""
 
     def __init__(self, scenario: Scenario, sensor: Sensor, profile: RobotProfile,
-                 cfg: SynthConfig | None = None, seed: int = 0) -> None:
-        self.scenario, self.sensor = scenario, sensor
+                 cfg: SynthConfig | None = None, seed: int = 0, send_joints: bool = True,
+                 ) -> None:
+        self.scenario, self.sensor, self.send_joints = scenario, sensor, send_joints
         self.scene = Scene(profile, sensor, scene_config(cfg))
+        cfg = self.scene.cfg
         self.rng = np.random.default_rng([seed, 11])
         self.room = build_scenario_room(self.scene, scenario, self.rng)
+        # Their own streams, as in model.synth.render_sequence: the arm and the full ToF
+        # model change nothing else a seed draws.
+        duration = scenario.n_frames / scenario.rate_hz
+        self.arm = ArmMotion.draw(self.scene.robot_joints, np.random.default_rng([seed, 12]),
+                                  scenario.t0, duration) if cfg.arm == "random" else \
+            ArmMotion.hold(self.scene.robot_joints, scenario.t0)
+        self.tof = ToFState.draw(self.scene, sensor, cfg, np.random.default_rng([seed, 13])) \
+            if cfg.artefacts and cfg.tof == "full" else None
 
     def frame(self, k: int) -> Capture:
         sc = self.scenario
         t = sc.t0 + k / sc.rate_hz
         T_map_base = sc.robot.pose(t)
+        joints = self.arm.at(t)
         self.scene.set_robot_pose(T_map_base)
-        dist, _ = self.scene.render(sc.head.pose(t))
-        depth = tof_artefacts(dist, self.sensor, self.scene.cfg, self.rng)
+        self.scene.set_joints(joints)
+        dist, ids = self.scene.render(sc.head.pose(t))
+        depth = tof_artefacts(dist, self.sensor, self.scene.cfg, self.rng, ids=ids,
+                              state=self.tof)
         return Capture(index=k, t=t, T_world_camera=sc.T_world_camera(t),
-                        T_map_base=sc.localisation.pose_for_frame(t), depth=depth,
-                        truth=Truth(sc.T_map_world, T_map_base), sequence="live")
+                       T_map_base=sc.localisation.pose_for_frame(t), depth=depth,
+                       truth=Truth(sc.T_map_world, T_map_base), sequence="live",
+                       joints=joints if self.send_joints else None)
 
 
 @dataclass(frozen=True)
@@ -102,7 +136,8 @@ class RenderSpec:
     sensor: str = "hl2_longthrow"
     robot: str = "husky_iiwa"
     rate_hz: float | None = None  # None: the sensor's
-    cfg: SynthConfig = field(default_factory=SynthConfig)
+    cfg: SynthConfig = field(default_factory=live_config)
+    send_joints: bool = True
 
     def make(self) -> tuple[Scenario, Sensor, RobotProfile]:
         sensor = Sensor.from_preset(self.sensor)
@@ -114,7 +149,8 @@ class RenderSpec:
 def _render_process(spec: RenderSpec, out: mp.Queue) -> None:
     try:
         scenario, sensor, profile = spec.make()
-        renderer = LiveRenderer(scenario, sensor, profile, spec.cfg, spec.seed)
+        renderer = LiveRenderer(scenario, sensor, profile, spec.cfg, spec.seed,
+                                spec.send_joints)
         for k in range(spec.n_frames):
             out.put(("capture", renderer.frame(k)))
         out.put(("end", None))

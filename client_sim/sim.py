@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from rich.console import Console
@@ -19,7 +19,7 @@ from robocal.client_sim.client import (
     run_session,
 )
 from robocal.client_sim.plot import plot_session
-from robocal.client_sim.render import RenderAhead, RenderError, RenderSpec
+from robocal.client_sim.render import RenderAhead, RenderError, RenderSpec, live_config
 from robocal.client_sim.replay import DatasetReplay
 from robocal.client_sim.summary import SessionSummary, summarize
 from robocal.client_sim.view import SessionView, summary_table, verdict_text
@@ -43,13 +43,17 @@ class SimOptions:
     plot: Path | None = None
     json_out: Path | None = None
     prefill: int | None = None  # None: LIVE_PREFILL live, nothing to wait for in a replay
+    arm_working: bool = True  # live: the arm moves (False: held in the transport pose)
+    send_joints: bool = True  # live: frames carry the arm's joint positions
 
 
 def make_source(opts: SimOptions) -> CaptureSource:
     if opts.dataset is not None:
         return DatasetReplay(opts.dataset, limit=opts.frames)
+    cfg = live_config() if opts.arm_working else replace(live_config(), arm="transport")
     return RenderAhead(RenderSpec(seed=opts.seed, n_frames=opts.frames or DEFAULT_LIVE_FRAMES,
-                                  sensor=opts.sensor, rate_hz=opts.fps))
+                                  sensor=opts.sensor, rate_hz=opts.fps, cfg=cfg,
+                                  send_joints=opts.send_joints))
 
 
 def play(opts: SimOptions, source: CaptureSource, console: Console, title: str

@@ -7,6 +7,7 @@ simulation frame (z up, ROBOT.md); the headset's world is a y-up frame with its 
 - ``HeadPath``: a person walks around the robot at head height, looking roughly at it, with
   the slow wander of a real head (smooth, not per-frame jitter, which a 45 Hz sensor would
   show as shaking).
+- ``ArmMotion``: the arm at work: it holds a pose, moves to the next, holds again.
 - ``Localisation``: the robot's own pose reports (AMCL-like), at their own rate, with noise
   and a delivery latency. A depth frame needs the robot's pose *at the frame's time*, not the
   latest report: ``PoseBuffer.at`` interpolates between the reports around it, which is what
@@ -24,7 +25,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from robocal.geometry.transforms import inv_T, make_T, rot_z
 from robocal.geometry.upright import R_zup_from_yup
-from robocal.model.synth import look_at
+from robocal.model.synth import ArmJoint, look_at
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,66 @@ class RobotPath:
         tangent = R_loop @ (self.direction * np.array([-a * math.sin(u), b * math.cos(u)]))
         yaw = math.atan2(tangent[1], tangent[0])
         return make_T(rot_z(yaw), [xy[0], xy[1], 0.0])
+
+
+@dataclass(frozen=True)
+class ArmMotion:
+    """The arm's joint positions q(t) (ROBOT.md: radians, keyed by the URDF's joint names).
+
+    Knots ``(times[i], poses[i])``: between two equal poses the arm holds, between two
+    different ones it moves, eased in and out (q follows 0.5 - 0.5 cos(pi s), so it starts and
+    stops at rest). Before the first knot it holds the first pose, after the last the last."""
+
+    names: tuple[str, ...]
+    times: tuple[float, ...]  # (K,) s, increasing
+    poses: np.ndarray  # (K, J) radians, column j for names[j]
+
+    @classmethod
+    def hold(cls, joints: list[ArmJoint], t0: float = 0.0) -> ArmMotion:
+        """The profile's pose, held (the transport pose of ROBOT.md)."""
+        movable = [j for j in joints if j.upper > j.lower]
+        return cls(tuple(j.name for j in movable), (t0,),
+                   np.array([[j.default for j in movable]], dtype=np.float64))
+
+    @classmethod
+    def draw(cls, joints: list[ArmJoint], rng: np.random.Generator, t0: float,
+             duration_s: float, hold_s: tuple[float, float] = (2.0, 8.0),
+             move_s: tuple[float, float] = (2.0, 5.0), max_speed_rad_s: float = 1.0,
+             ) -> ArmMotion:
+        """A working arm over ``duration_s`` from ``t0``: the profile's pose first, then poses
+        drawn within 90 % of the URDF's limits (as model.synth's ``arm="random"``), each held
+        for ``hold_s`` and reached in ``move_s``, slower where the move is long: no joint
+        faster than ``max_speed_rad_s`` at the middle of a move (the iiwa's own limits are
+        1.5-2.3 rad/s; a working arm near people runs well below them)."""
+        base = cls.hold(joints, t0)
+        movable = [j for j in joints if j.upper > j.lower]
+        lo = np.array([j.lower for j in movable])
+        hi = np.array([j.upper for j in movable])
+        times, poses = [t0], [base.poses[0]]
+        t = t0
+        while t < t0 + duration_s:
+            t += float(rng.uniform(*hold_s))
+            times.append(t)
+            poses.append(poses[-1])
+            nxt = lo + (hi - lo) * (0.05 + 0.9 * rng.uniform(size=len(movable)))
+            # The eased move's peak speed is pi/2 times its mean.
+            fastest = 0.5 * np.pi * float(np.max(np.abs(nxt - poses[-1]), initial=0.0))
+            t += max(float(rng.uniform(*move_s)), fastest / max_speed_rad_s)
+            times.append(t)
+            poses.append(nxt)
+        return cls(base.names, tuple(times), np.array(poses))
+
+    def at(self, t: float) -> dict[str, float]:
+        i = bisect.bisect_right(self.times, t) - 1
+        if i < 0:
+            q = self.poses[0]
+        elif i >= len(self.times) - 1:
+            q = self.poses[-1]
+        else:
+            s = (t - self.times[i]) / (self.times[i + 1] - self.times[i])
+            s = 0.5 - 0.5 * math.cos(math.pi * s)
+            q = (1 - s) * self.poses[i] + s * self.poses[i + 1]
+        return {n: float(v) for n, v in zip(self.names, q, strict=True)}
 
 
 @dataclass(frozen=True)

@@ -114,6 +114,7 @@ TrainConfigName = StrEnum("TrainConfigName", ["cpu", "paper"])
 Heading = StrEnum("Heading", ["bins", "direct"])
 SensorPreset = StrEnum("SensorPreset", ["hl2_longthrow", "hl2_ahat", "hl1_longthrow"])
 Codec = StrEnum("Codec", ["rvl", "zstd", "lz4", "png", "raw", "points"])
+LiveArm = StrEnum("LiveArm", ["working", "transport"])
 LogLevel = StrEnum("LogLevel", ["debug", "info", "warning", "error"])
 ArmMotion = StrEnum("ArmMotion", ["transport", "random"])
 
@@ -705,6 +706,11 @@ def sim(
     sensor: Annotated[SensorPreset, typer.Option(help="Live: the sensor preset.")]
     = SensorPreset.hl2_longthrow,
     seed: Annotated[int, typer.Option(help="Live: the session's room and walk.")] = 0,
+    arm: Annotated[LiveArm, typer.Option(help="Live: the arm at work (holding, moving to "
+                                              "poses within its limits) or held in the "
+                                              "transport pose.")] = LiveArm.working,
+    joints: Annotated[bool, typer.Option(help="Live: send the arm's joint positions with "
+                                              "each frame (PROTOCOL.md joints).")] = True,
     plot: Annotated[Path | None, typer.Option(help="Save error and latency per frame "
                                                    "(PNG).")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the summary here.")]
@@ -721,7 +727,8 @@ def sim(
 
     opts = SimOptions(url=url, token=token, fps=fps, frames=frames, codec=codec.value,
                       dataset=dataset, sensor=sensor.value, seed=seed, plot=plot,
-                      json_out=json_out)
+                      json_out=json_out, arm_working=arm is LiveArm.working,
+                      send_joints=joints)
     raise typer.Exit(run_sim(opts, _console()))
 
 

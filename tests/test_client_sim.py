@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,7 @@ from robocal.client_sim.summary import (
     summarize,
 )
 from robocal.client_sim.trajectory import (
+    ArmMotion,
     HeadPath,
     Localisation,
     LocalisationConfig,
@@ -36,7 +38,7 @@ from robocal.client_sim.trajectory import (
     make_scenario,
 )
 from robocal.geometry.transforms import inv_T, make_T, rot_z, yaw_of
-from robocal.model.synth import SynthConfig, generate
+from robocal.model.synth import ArmJoint, SynthConfig, generate
 from robocal.server.settings import Settings
 from robocal.wire.protocol import Result
 from tests.test_server_helpers import live_server, write_random_checkpoint
@@ -359,6 +361,61 @@ def test_renderer_is_deterministic_and_labels_its_truth() -> None:
     assert np.allclose(fa.T_world_camera, inv_T(sc.T_map_world) @ sc.head.pose(fa.t))
     # The reported pose is the localisation's, off by its noise only.
     assert np.linalg.norm(fa.T_map_base[:3, 3] - fa.truth.T_map_base[:3, 3]) < 0.1
+
+    # The arm works by default, and its joints go with the frame the robot was drawn in.
+    assert fa.joints == a.arm.at(fa.t) and len(fa.joints) == 7
+
+
+# iiwa-like: seven joints about +-2-3 rad, and one whose limits pin it (a fixed joint).
+_JOINTS = [ArmJoint(0, i, f"j{i}", -lim, lim, 0.1 * i)
+           for i, lim in enumerate((2.967, 2.094, 2.967, 2.094, 2.967, 2.094, 3.054))]
+
+
+def test_arm_motion_holds_moves_and_stays_within_its_limits() -> None:
+    joints = [*_JOINTS, ArmJoint(0, 9, "pinned", 0.0, 0.0, 0.0)]
+    arm = ArmMotion.draw(joints, np.random.default_rng(3), t0=100.0, duration_s=120.0,
+                         max_speed_rad_s=1.0)
+    assert arm.names == tuple(f"j{i}" for i in range(7))  # the pinned joint is not moved
+    assert arm.at(0.0) == arm.at(100.0) == {j.name: j.default for j in _JOINTS}
+    ts = np.arange(100.0, 225.0, 0.01)
+    q = np.array([list(arm.at(t).values()) for t in ts])
+    lo, hi = np.array([j.lower for j in _JOINTS]), np.array([j.upper for j in _JOINTS])
+    assert (q >= 0.9 * lo - 1e-9).all() and (q <= 0.9 * hi + 1e-9).all()
+    speed = np.abs(np.diff(q, axis=0)) / 0.01
+    assert speed.max() <= 1.0 + 1e-3  # no joint faster than asked, moves eased in and out
+    moving = (speed > 1e-6).any(axis=1)
+    assert 0.2 < moving.mean() < 0.8  # it holds poses, and it moves between them
+    assert arm.times[-1] >= 220.0 and arm.at(1e6) == arm.at(arm.times[-1])
+    same = ArmMotion.draw(joints, np.random.default_rng(3), t0=100.0, duration_s=120.0)
+    assert same.times == arm.times and np.array_equal(same.poses, arm.poses)
+
+
+def test_live_renderer_moves_the_arm_and_models_the_sensor() -> None:
+    spec = RenderSpec(seed=4, n_frames=200, rate_hz=5.0)  # 40 s: the arm moves in it
+    working = LiveRenderer(*spec.make(), spec.cfg, spec.seed)
+    held = LiveRenderer(*spec.make(), replace(spec.cfg, arm="transport"), spec.seed,
+                        send_joints=False)
+    assert working.tof is not None  # synth-3's sensor: the full time-of-flight model
+    k = next(k for k in range(200)
+             if any(abs(v - held.arm.at(0.0)[n]) > 0.5 for n, v in
+                    working.arm.at(spec.make()[0].t0 + k / 5.0).items()))
+    fw, fh = working.frame(k), held.frame(k)
+    assert fh.joints is None and fw.joints is not None
+    assert np.array_equal(fw.truth.T_map_base, fh.truth.T_map_base)
+    assert (fw.depth != fh.depth).mean() > 0.001  # the arm is elsewhere in the image
+    basic = LiveRenderer(*spec.make(), replace(spec.cfg, tof="basic"), spec.seed)
+    assert basic.tof is None and not np.array_equal(basic.frame(k).depth, fw.depth)
+
+
+def test_sim_options_choose_the_live_arm_and_joints() -> None:
+    from robocal.client_sim.sim import SimOptions, make_source
+
+    default = make_source(SimOptions(url="ws://x/v1/stream"))
+    held = make_source(SimOptions(url="ws://x/v1/stream", arm_working=False, send_joints=False))
+    assert isinstance(default, RenderAhead) and isinstance(held, RenderAhead)
+    assert (default.spec.cfg.arm, default.spec.send_joints) == ("random", True)
+    assert (held.spec.cfg.arm, held.spec.send_joints) == ("transport", False)
+    assert held.spec.cfg.tof == default.spec.cfg.tof == "full"
 
 
 # -- the commands -------------------------------------------------------------------------------

@@ -109,7 +109,7 @@ def render_scene(seed: int = 3, n_frames: int = 30, speed_mps: float = 0.5,
                  rate_hz: float = 5.0) -> StandInScene:
     """``n_frames`` long-throw frames along a client_sim scenario whose robot drives at
     ``speed_mps``, rendered by model.synth (client_sim.render.LiveRenderer)."""
-    from robocal.client_sim.render import LiveRenderer
+    from robocal.client_sim.render import LiveRenderer, live_config
     from robocal.client_sim.trajectory import Localisation, Scenario, make_scenario
     from robocal.geometry.sensors import Sensor
     from robocal.model.profiles import load_profile
@@ -121,7 +121,12 @@ def render_scene(seed: int = 3, n_frames: int = 30, speed_mps: float = 0.5,
     scenario = Scenario(base.T_map_world, robot, replace(base.head, robot=robot),
                         Localisation(robot, loc.cfg, loc.start, loc.end, loc.seed),
                         base.rate_hz, base.t0, base.n_frames)
-    renderer = LiveRenderer(scenario, sensor, load_profile("husky_iiwa"), seed=seed)
+    # The arm held and synth-2's sensor (the basic artefacts): the stand-in robot publishes
+    # no joint_states, and the tests it serves check the relay's pairing and clocks against
+    # errors measured on these frames; what synth-3's sensor and a working arm do to a
+    # session is the session benchmarks' (docs/verification.md).
+    renderer = LiveRenderer(scenario, sensor, load_profile("husky_iiwa"),
+                            replace(live_config(), arm="transport", tof="basic"), seed=seed)
     frames = []
     for k in range(n_frames):
         cap = renderer.frame(k)
