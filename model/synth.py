@@ -82,6 +82,12 @@ class SynthConfig:
     p_robot_absent: float = 0.12  # sequences without the robot
     p_look_away: float = 0.06  # frames aimed away from the robot
     p_partial: float = 0.15  # sequences aimed off the robot (partly out of view)
+    # How far off: the aim point's offset from the robot's box centre, sigma in metres
+    # (horizontal; half that vertically). 0.7 leaves most of the robot in a long-throw view;
+    # at 1.0 and 0.8-2.5 m, about a fifth of the robots keep at most a third of their box
+    # in view and a quarter of the frames lose the robot (docs/real-data.md, "What the
+    # composites show").
+    partial_aim_sigma_m: float = 0.7
     # Headset to robot box centre, horizontal: from arm's length to beyond the long-throw
     # range (points past sensor.max_m are cut; a frame without robot points is no-robot).
     distance_m: tuple[float, float] = (0.8, 5.0)
@@ -852,7 +858,7 @@ def plan_sequence(rng: np.random.Generator, cfg: SynthConfig, profile: RobotProf
     dr = rng.uniform(-0.3, 0.3)
     height = rng.uniform(*cfg.head_height_m)
     partial = rng.random() < cfg.p_partial
-    aim_sigma = 0.7 if partial else 0.2
+    aim_sigma = cfg.partial_aim_sigma_m if partial else 0.2
     aim_offset = rng.normal(0, aim_sigma, size=3) * [1, 1, 0.5]
     center_base = profile.box_center_base
     camera_poses = []

@@ -228,6 +228,13 @@ def synth(
     look_away: Annotated[float | None, typer.Option(
         min=0.0, max=1.0, help="Share of frames aimed away from the robot (default 0.06).")]
     = None,
+    partial: Annotated[float | None, typer.Option(
+        min=0.0, max=1.0, help="Share of sequences aimed off the robot, partly out of view "
+                               "(default 0.15).")] = None,
+    partial_aim: Annotated[float | None, typer.Option(
+        min=0.0, help="How far off those aim: sigma of the aim point's offset from the "
+                      "robot, metres (default 0.7; 1.0 cuts more robots by the image's "
+                      "edge and loses more from view).")] = None,
     decoys: Annotated[float, typer.Option(
         min=0.0, max=1.0, help="Share of robot-free sequences with a look-alike (a robot-sized "
                                "cabinet, a Husky alone) where the robot would be.")] = 0.0,
@@ -271,6 +278,10 @@ def synth(
         over["p_look_away"] = look_away
     if occluders is not None:
         over["p_occluder"] = occluders
+    if partial is not None:
+        over["p_partial"] = partial
+    if partial_aim is not None:
+        over["partial_aim_sigma_m"] = partial_aim
     if distance is not None:
         if not 0 < distance[0] <= distance[1]:
             raise UsageError(f"--distance needs 0 < min <= max, got {distance}")

@@ -154,3 +154,32 @@ def test_arm_moves_within_its_limits_and_a_real_lens_renders(tmp_path) -> None:
     assert any(abs(joints[0][k] - joints[-1][k]) > 0.05 for k in limits)  # it moved
     # Not the preset's lens any more: a client must send the LUT, not the preset's name.
     assert ds.sensor.preset is None
+
+
+def test_partial_sequences_aim_further_off_the_robot_as_asked() -> None:
+    from robocal.model.profiles import load_profile
+    from robocal.model.synth import plan_sequence
+
+    prof = load_profile("husky_iiwa")
+
+    def off_axis_deg(cfg: SynthConfig, seed: int) -> float:
+        """Mean angle between the camera's optical axis and the robot's box centre."""
+        plan = plan_sequence(np.random.default_rng(seed), cfg, prof, 5.0, 10)
+        out = []
+        for T_mb, T_mc in zip(plan.robot_poses, plan.camera_poses, strict=True):
+            c = T_mb[:3, :3] @ prof.box_center_base + T_mb[:3, 3]
+            ray = (c - T_mc[:3, 3]) / np.linalg.norm(c - T_mc[:3, 3])
+            out.append(np.degrees(np.arccos(np.clip(ray @ T_mc[:3, 2], -1, 1))))
+        return float(np.mean(out))
+
+    # The defaults, spelt out, draw the same plan: sets rendered before are unchanged.
+    for seed in range(5):
+        a = plan_sequence(np.random.default_rng(seed), SynthConfig(), prof, 5.0, 10)
+        b = plan_sequence(np.random.default_rng(seed), SynthConfig(partial_aim_sigma_m=0.7),
+                          prof, 5.0, 10)
+        assert all(np.array_equal(x, y) for x, y in zip(a.camera_poses, b.camera_poses,
+                                                        strict=True))
+    centred = [off_axis_deg(SynthConfig(p_partial=0.0, p_look_away=0.0), s) for s in range(40)]
+    wide = [off_axis_deg(SynthConfig(p_partial=1.0, partial_aim_sigma_m=1.5, p_look_away=0.0), s)
+            for s in range(40)]
+    assert np.median(wide) > 2 * np.median(centred) and np.median(wide) > 15.0
