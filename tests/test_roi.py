@@ -339,13 +339,20 @@ def test_second_stage_is_optional_and_old_weights_load_strictly() -> None:
         assert not any(k.startswith("roi.") for k in ckpt["model"]), v
     model, _ = load_checkpoint(DEFAULT_WEIGHTS.with_name("husky_iiwa-v3.pt"))
     assert isinstance(model.roi, RoiHead) and model.roi2 is None and not model.cfg.roi2
-    # The shipped ones (version 4): a grouped head, then version 3's as the second head.
-    model, ckpt = load_checkpoint(DEFAULT_WEIGHTS)
+    # Version 4: a grouped head, then version 3's as the second head.
+    model, ckpt = load_checkpoint(DEFAULT_WEIGHTS.with_name("husky_iiwa-v4.pt"))
     assert isinstance(model.roi, RoiHead) and model.cfg.roi and model.cfg.roi_groups > 0
     assert isinstance(model.roi2, RoiHead) and model.cfg.roi2 and model.cfg.roi2_groups == 0
     v3 = read_checkpoint(DEFAULT_WEIGHTS.with_name("husky_iiwa-v3.pt"))["model"]
     for k, v in v3.items():  # version 3 inside: its first stage, and its head as roi2
         assert torch.equal(ckpt["model"][k.replace("roi.", "roi2.", 1)], v), k
+    # The shipped ones (version 5): version 4's two heads on a retrained first stage.
+    model, shipped = load_checkpoint(DEFAULT_WEIGHTS)
+    assert shipped["config"] == ckpt["config"]
+    heads = [k for k in ckpt["model"] if k.startswith(("roi.", "roi2."))]
+    assert heads and all(torch.equal(shipped["model"][k], ckpt["model"][k]) for k in heads)
+    assert any(not torch.equal(shipped["model"][k], v) for k, v in ckpt["model"].items()
+               if k not in heads)
 
 
 def test_config_round_trips_the_roi_fields() -> None:
@@ -816,33 +823,34 @@ def test_export_then_stacks_a_head_on_the_same_first_stage(
         train_roi(roi_run.crops, out, tmp_path / "c", rcfg0, log=lambda _: None)
 
 
-def test_export_heads_from_grafts_the_shipped_heads_onto_a_first_stage(tmp_path: Path) -> None:
+def test_export_heads_from_grafts_version_4s_heads_onto_a_first_stage(tmp_path: Path) -> None:
     """Version 4 is version 2's first stage under two heads, so grafting version 4's heads
     onto version 2 must give version 4 back, tensor for tensor and setting for setting."""
     from tests.test_cli import assert_usage_error, robocal
 
     v2 = DEFAULT_WEIGHTS.with_name("husky_iiwa-v2.pt")
+    V4 = DEFAULT_WEIGHTS.with_name("husky_iiwa-v4.pt")
     out = tmp_path / "graft.pt"
-    res = robocal("export", str(v2), str(out), "--heads-from", str(DEFAULT_WEIGHTS))
+    res = robocal("export", str(v2), str(out), "--heads-from", str(V4))
     assert res.returncode == 0, res.stderr
-    got, v4 = read_checkpoint(out), read_checkpoint(DEFAULT_WEIGHTS)
+    got, v4 = read_checkpoint(out), read_checkpoint(V4)
     assert got["config"] == v4["config"]
     assert got["model"].keys() == v4["model"].keys()
     for k, v in v4["model"].items():
         assert torch.equal(got["model"][k], v), k
-    assert got["meta"]["heads_from"] == str(DEFAULT_WEIGHTS)
+    assert got["meta"]["heads_from"] == str(V4)
     assert got["meta"]["roi2"] == v4["meta"]["roi2"]
     # The first stage's tensors are the graft's own: a changed one stays changed.
     moved = read_checkpoint(v2)
     k0 = next(iter(moved["model"]))
     moved["model"][k0] = moved["model"][k0] + 1
     torch.save(moved, tmp_path / "moved.pt")
-    export_weights(tmp_path / "moved.pt", out, heads_from=DEFAULT_WEIGHTS)
+    export_weights(tmp_path / "moved.pt", out, heads_from=V4)
     assert torch.equal(read_checkpoint(out)["model"][k0], moved["model"][k0])
     # Refused, nothing written: onto a second stage, from a first stage alone, another floor,
     # another backbone, both --then and --heads-from.
     bad = tmp_path / "x.pt"
-    for src, heads, why in ((DEFAULT_WEIGHTS, DEFAULT_WEIGHTS, "already has a second stage"),
+    for src, heads, why in ((V4, V4, "already has a second stage"),
                             (v2, v2, "no second stage to graft")):
         assert_usage_error(robocal("export", str(src), str(bad), "--heads-from", str(heads)),
                            why)
@@ -850,14 +858,14 @@ def test_export_heads_from_grafts_the_shipped_heads_onto_a_first_stage(tmp_path:
     floor["config"]["floor_percentile"] = 5.0
     torch.save(floor, tmp_path / "floor.pt")
     with pytest.raises(UsageError, match=r"differ in \['floor_percentile'\]"):
-        export_weights(tmp_path / "floor.pt", bad, heads_from=DEFAULT_WEIGHTS)
+        export_weights(tmp_path / "floor.pt", bad, heads_from=V4)
     wide = read_checkpoint(v2)
     wide["model"][k0] = torch.zeros(wide["model"][k0].shape[0] + 1, *wide["model"][k0].shape[1:])
     torch.save(wide, tmp_path / "wide.pt")
     with pytest.raises(UsageError, match="the first stage's tensors"):
-        export_weights(tmp_path / "wide.pt", bad, heads_from=DEFAULT_WEIGHTS)
+        export_weights(tmp_path / "wide.pt", bad, heads_from=V4)
     with pytest.raises(UsageError, match="one at a time"):
-        export_weights(v2, bad, then=DEFAULT_WEIGHTS, heads_from=DEFAULT_WEIGHTS)
+        export_weights(v2, bad, then=V4, heads_from=V4)
     assert not bad.exists()
 
 
