@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from robocal.geometry.boxes import box_corners, points_in_box
+from robocal.geometry.boxes import T_from_box, box_corners
 from robocal.geometry.transforms import inv_T, transform_points
-from robocal.model.dataset import Dataset, DepthFrame, Sample
+from robocal.model.dataset import Dataset, DepthFrame, Label, Sample
 from robocal.model.detector import Detector
-from robocal.model.evaluate import FrameResult, compute_metrics, json_safe
+from robocal.model.evaluate import FrameResult, compute_metrics, frame_result, json_safe
 
 # By how many of the box's 9 points (8 corners, centre) lie in the image.
 GROUPS = ((0, 3, "0-3 of 9"), (4, 6, "4-6 of 9"), (7, 8, "7-8 of 9"), (9, 9, "9 of 9"))
@@ -66,8 +66,8 @@ def box_in_view(frame: DepthFrame, sample: Sample, inside: ImageTest) -> tuple[i
     return int(ins.sum()), int(ins[:8][top].sum())
 
 
-def robot_cells(ds: Dataset, frame: DepthFrame, sample: Sample, grid=(4, 2, 3),
-                min_points: int = 3) -> int:
+def robot_cells(ds: Dataset, frame: DepthFrame, label: Label, sample: Sample,
+                grid=(4, 2, 3), min_points: int = 3) -> int:
     """How many cells of the label box cut into a ``grid`` (length, width, height) hold at
     least ``min_points`` of the robot's own pixels (the renderer's ``robot_mask``, through the
     sensor and its range limits): how much of the robot the frame shows, whatever the image's
@@ -76,12 +76,11 @@ def robot_cells(ds: Dataset, frame: DepthFrame, sample: Sample, grid=(4, 2, 3),
     if frame.robot_mask is None:
         raise ValueError(f"{ds.root}: frame {frame.id} has no robot_mask (not rendered?)")
     depth = np.where(frame.robot_mask, frame.depth, 0).astype(frame.depth.dtype)
-    p = ds.sample(frame.id, frame=replace(frame, depth=depth)).points
+    p_upright = ds.sample(frame.id, frame=replace(frame, depth=depth), label=label).points
     g = sample.boxes[0]
-    c, s = np.cos(-g[6]), np.sin(-g[6])
-    d = p - g[:3]
-    local = np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
-    cell = np.floor((local / g[3:6] + 0.5) * np.array(grid)).astype(int)
+    T_upright_box = T_from_box(g, np.zeros(3))  # the box's centre frame, x along its length
+    p_box = transform_points(inv_T(T_upright_box), p_upright)
+    cell = np.floor((p_box / g[3:6] + 0.5) * np.array(grid)).astype(int)
     ok = np.all((cell >= 0) & (cell < np.array(grid)), axis=1)
     _, counts = np.unique(cell[ok], axis=0, return_counts=True)
     return int((counts >= min_points).sum())
@@ -113,13 +112,9 @@ def main() -> None:
                 pts = pts[np.linalg.norm(pts[:, :2] - g[:2], axis=1) < args.only_near]
                 sample = replace(sample, points=pts)
             dets = det.detect(pts) if len(pts) else []
-            hard = np.array([points_in_box(pts, b).sum() < args.min_points
-                             for b in sample.boxes], dtype=bool)
-            res = FrameResult(boxes=np.array([d.box for d in dets]).reshape(-1, 7),
-                              scores=np.array([d.score for d in dets]), gt=sample.boxes,
-                              gt_hard=hard, latency_ms=0.0)
+            res = frame_result(sample, dets, args.min_points)
             share, top = box_in_view(frame, sample, inside)
-            rows.append((share, top, robot_cells(ds, frame, sample), res))
+            rows.append((share, top, robot_cells(ds, frame, label, sample), res))
     out: dict = {"data": [str(d) for d in args.data],
                  "checkpoint": str(args.checkpoint or "shipped"), "only_near_m": args.only_near,
                  "robots": len(rows),

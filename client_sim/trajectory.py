@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from robocal.geometry.transforms import inv_T, make_T, rot_z
 from robocal.geometry.upright import R_zup_from_yup
-from robocal.model.synth import ArmJoint, look_at
+from robocal.model.synth import ArmJoint, arm_pose_within_limits, look_at, movable_joints
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class ArmMotion:
     @classmethod
     def hold(cls, joints: list[ArmJoint], t0: float = 0.0) -> ArmMotion:
         """The profile's pose, held (the transport pose of ROBOT.md)."""
-        movable = [j for j in joints if j.upper > j.lower]
+        movable = movable_joints(joints)
         return cls(tuple(j.name for j in movable), (t0,),
                    np.array([[j.default for j in movable]], dtype=np.float64))
 
@@ -86,16 +86,14 @@ class ArmMotion:
         faster than ``max_speed_rad_s`` at the middle of a move (the iiwa's own limits are
         1.5-2.3 rad/s; a working arm near people runs well below them)."""
         base = cls.hold(joints, t0)
-        movable = [j for j in joints if j.upper > j.lower]
-        lo = np.array([j.lower for j in movable])
-        hi = np.array([j.upper for j in movable])
+        movable = movable_joints(joints)
         times, poses = [t0], [base.poses[0]]
         t = t0
         while t < t0 + duration_s:
             t += float(rng.uniform(*hold_s))
             times.append(t)
             poses.append(poses[-1])
-            nxt = lo + (hi - lo) * (0.05 + 0.9 * rng.uniform(size=len(movable)))
+            nxt = np.array(list(arm_pose_within_limits(movable, rng).values()))
             # The eased move's peak speed is pi/2 times its mean.
             fastest = 0.5 * np.pi * float(np.max(np.abs(nxt - poses[-1]), initial=0.0))
             t += max(float(rng.uniform(*move_s)), fastest / max_speed_rad_s)

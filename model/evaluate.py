@@ -218,6 +218,17 @@ def scored_frames(det, data: DataRoots, min_points: int, limit: int | None, prog
         yield from scored_dataset(det, ds, min_points, limit, progress)
 
 
+def frame_result(sample: Sample, dets: list[Detection], min_points: int,
+                 latency_ms: float = 0.0) -> FrameResult:
+    """The detector's FrameResult for one frame: its detections against the sample's boxes,
+    a box with fewer than ``min_points`` of the sample's points in it counted as hard."""
+    hard = np.array([points_in_box(sample.points, b).sum() < min_points
+                     for b in sample.boxes], dtype=bool)
+    return FrameResult(boxes=np.array([d.box for d in dets]).reshape(-1, 7),
+                       scores=np.array([d.score for d in dets]), gt=sample.boxes,
+                       gt_hard=hard, latency_ms=latency_ms)
+
+
 def scored_dataset(det, ds: Dataset, min_points: int, limit: int | None, progress=None):
     for fid in ds.ids[:limit] if limit else ds.ids:
         label = ds.label(fid)
@@ -229,12 +240,7 @@ def scored_dataset(det, ds: Dataset, min_points: int, limit: int | None, progres
         sample = ds.sample(fid, frame=frame, label=label)
         dets = det.detect(sample.points)
         latency = 1000 * (time.perf_counter() - t0)
-        hard = np.array([points_in_box(sample.points, b).sum() < min_points
-                         for b in sample.boxes], dtype=bool)
-        yield label, sample, dets, FrameResult(
-            boxes=np.array([d.box for d in dets]).reshape(-1, 7),
-            scores=np.array([d.score for d in dets]), gt=sample.boxes, gt_hard=hard,
-            latency_ms=latency)
+        yield label, sample, dets, frame_result(sample, dets, min_points, latency)
         if progress:
             progress(1)
 

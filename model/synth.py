@@ -218,6 +218,18 @@ class ArmJoint:
     default: float  # the profile's pose
 
 
+def movable_joints(joints: list[ArmJoint]) -> list[ArmJoint]:
+    """The joints that move (a fixed or pinned joint has upper == lower)."""
+    return [j for j in joints if j.upper > j.lower]
+
+
+def arm_pose_within_limits(movable: list[ArmJoint], rng: np.random.Generator
+                           ) -> dict[str, float]:
+    """A pose drawn uniformly within the middle 90 % of each joint's URDF limits."""
+    return {j.name: float(rng.uniform(j.lower, j.upper) * 0.9 + 0.05 * (j.lower + j.upper))
+            for j in movable}
+
+
 @dataclass(frozen=True)
 class PersonDims:
     """A human's build in its own frame (x forward, y left, z up, origin on the floor between
@@ -511,11 +523,10 @@ class Scene:
     def arm_path(self, rng: np.random.Generator, n_frames: int) -> list[dict[str, float]]:
         """Joint positions per frame: the profile's pose held, or (``arm="random"``) a move
         between two poses drawn within 90 % of the limits, eased in and out."""
-        movable = [j for j in self.robot_joints if j.upper > j.lower]
+        movable = movable_joints(self.robot_joints)
         if self.cfg.arm != "random":
             return [{j.name: j.default for j in movable}] * n_frames
-        a, b = ({j.name: float(rng.uniform(j.lower, j.upper) * 0.9
-                               + 0.05 * (j.lower + j.upper)) for j in movable} for _ in range(2))
+        a, b = (arm_pose_within_limits(movable, rng) for _ in range(2))
         out = []
         for k in range(n_frames):
             s = 0.5 - 0.5 * np.cos(np.pi * k / max(n_frames - 1, 1))
