@@ -4,6 +4,8 @@
     python benchmarks/bench_detector.py --config paper
     python benchmarks/bench_detector.py --checkpoint model/weights/husky_iiwa.pt
     python benchmarks/bench_detector.py --checkpoint A.pt --checkpoint B.pt   # interleaved
+    python benchmarks/bench_detector.py --checkpoint A.pt --data DATASET      # real scenes
+    python benchmarks/bench_detector.py --checkpoint A.pt --unfolded          # BN kept too
 
 The timing covers what a server does per frame: depth -> camera points (LUT), the upright
 transform, then Detector.detect (subsampling, the network, decoding, NMS). Weights do not
@@ -12,6 +14,14 @@ is run with a zero threshold, the worst case for NMS (``--worst-case`` runs a ch
 with a second stage, it then judges its full ``roi_proposals`` boxes every frame). As the
 server, it first asks glibc to keep freed memory (robocal/allocator.py; ``--default-malloc``
 leaves glibc's defaults, to compare).
+
+The block frame is not a scene: on it the first stage keeps one to four boxes, where a room
+with a robot in it keeps five to eight for the second stage to judge (the frame's cost grows
+by about 4 ms a box). ``--data DATASET`` times the frames of a rendered or recorded dataset
+instead (its first ``--frames``, each once per run, in its own sensor) and reports how many
+boxes the second stage judged. ``--unfolded`` also runs each checkpoint's network with its
+BatchNorms as trained (model/detector.py ``fold_batchnorm``), interleaved, to measure what
+folding them saves.
 """
 
 # ruff: noqa: E402
@@ -36,6 +46,8 @@ from robocal.allocator import keep_freed_memory
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import inv_T, make_T, rot_x, transform_points
 from robocal.geometry.upright import T_world_upright
+from robocal.model.checkpoint import load_checkpoint
+from robocal.model.dataset import Dataset
 from robocal.model.detector import Detector
 from robocal.model.pointops import numba_threads
 from robocal.model.profiles import load_profile
@@ -69,6 +81,11 @@ def main() -> None:
                          "proposal, and a second stage (if any) on its full roi_proposals")
     ap.add_argument("--default-malloc", action="store_true",
                     help="leave glibc's allocator defaults (the server keeps freed memory)")
+    ap.add_argument("--data", type=Path, default=None,
+                    help="time this dataset's frames (robot and room) instead of the block")
+    ap.add_argument("--frames", type=int, default=40, help="with --data: its first N frames")
+    ap.add_argument("--unfolded", action="store_true",
+                    help="also run each checkpoint with its BatchNorms unfolded, interleaved")
     args = ap.parse_args()
     kept = False if args.default_malloc else keep_freed_memory()
 
@@ -79,18 +96,35 @@ def main() -> None:
         if args.worst_case:
             det.model.cfg = replace(det.cfg, score_threshold=0.0)
         dets.append((ck, det))
+        if args.unfolded:
+            raw = Detector.load(ck, device=args.device)
+            model, _ = load_checkpoint(ck, raw.device)
+            raw.model = model.eval()  # as trained: BatchNorm layers run on their own
+            if args.worst_case:
+                raw.model.cfg = replace(raw.cfg, score_threshold=0.0)
+            dets.append((f"{ck} (BatchNorm unfolded)", raw))
     if not dets:
         torch.manual_seed(0)
         cfg = replace(get_config(args.config), score_threshold=0.0)
         dets.append(("(random init)", Detector(VoteNet(cfg), load_profile("husky_iiwa"),
                                                device=args.device)))
-    sensor = Sensor.from_preset("hl2_longthrow")
-    depth, T_wc = synthetic_frame(sensor)
+    if args.data is None:
+        sensor = Sensor.from_preset("hl2_longthrow")
+        depth, T_wc = synthetic_frame(sensor)
+        frames = [(sensor, depth, T_wc, WORLD_UP)]
+        where = f"frame {sensor.width}x{sensor.height}"
+    else:
+        ds = Dataset(args.data)
+        frames = [(ds.sensor, f.depth, f.T_world_camera, ds.world_up)
+                  for f in map(ds.frame, ds.ids[: args.frames])]
+        sensor = ds.sensor
+        where = f"{len(frames)} frames of {args.data} ({sensor.width}x{sensor.height})"
 
-    def run_once(det: Detector) -> tuple[float, float, int, int]:
+    def run_once(det: Detector, frame) -> tuple[float, float, int, int]:
+        sens, depth, T_wc, up = frame
         t0 = time.perf_counter()
-        pts = sensor.points(depth)  # (N,3) camera frame
-        T_wu = T_world_upright(T_wc, WORLD_UP)
+        pts = sens.points(depth)  # (N,3) camera frame
+        T_wu = T_world_upright(T_wc, up)
         pts_u = transform_points(inv_T(T_wu) @ T_wc, pts)
         t1 = time.perf_counter()
         dets_ = det.detect(pts_u)
@@ -99,33 +133,44 @@ def main() -> None:
         t2 = time.perf_counter()
         return t1 - t0, t2 - t0, len(pts_u), len(dets_)
 
+    def judged(det: Detector, frame) -> int:
+        """How many boxes the second stage judges on this frame (0 without one)."""
+        sens, depth, T_wc, up = frame
+        pts = transform_points(inv_T(T_world_upright(T_wc, up)) @ T_wc, sens.points(depth))
+        pts = pts[np.isfinite(pts).all(axis=1)].astype(np.float32)
+        first, _ = det.first_stage([pts])[0]
+        return min(len(first), det.cfg.roi_proposals) if det.cfg.roi else 0
+
     for _ in range(args.warmup):  # numba JIT / cache load, allocator warm-up
         for _, det in dets:
-            run_once(det)
+            run_once(det, frames[0])
     pre: dict[str, list[float]] = {name: [] for name, _ in dets}
     total: dict[str, list[float]] = {name: [] for name, _ in dets}
-    shape: dict[str, tuple[int, int]] = {}
+    shape: dict[str, tuple[float, float]] = {}
     for _ in range(args.runs):
-        for name, det in dets:
-            a, b, n_pts, n_det = run_once(det)
-            pre[name].append(a)
-            total[name].append(b)
-            shape[name] = (n_pts, n_det)
+        for frame in frames:
+            for name, det in dets:
+                a, b, _, _ = run_once(det, frame)
+                pre[name].append(a)
+                total[name].append(b)
+    for name, det in dets:  # outside the timing: what each frame held and made
+        n_pts = [run_once(det, f)[2] for f in frames]
+        shape[name] = (float(np.median(n_pts)), float(np.mean([judged(det, f) for f in frames])))
     print(f"torch threads {torch.get_num_threads()}  numba threads {numba_threads()}  "
           f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY')}  load {os.getloadavg()[0]:.2f}"
           f"{'  worst case (score threshold 0)' if args.worst_case else ''}"
           f"  malloc {'keeps freed memory' if kept else 'glibc defaults'}")
     for name, det in dets:
         cfg = det.cfg
-        n_pts, n_det = shape[name]
+        n_pts, n_judged = shape[name]
         ms = np.array(total[name]) * 1000
-        second = f", second stage on {cfg.roi_proposals}" if cfg.roi else ""
+        second = (f", the second stage judging {n_judged:.1f} boxes (of at most "
+                  f"{cfg.roi_proposals}) a frame" if cfg.roi else "")
         print(f"config {cfg.name}  checkpoint {name}  device {det.device}")
-        print(f"  frame {sensor.width}x{sensor.height}: {n_pts} points -> "
-              f"{cfg.infer_points or n_pts} network points, {cfg.num_proposals} proposals"
-              f"{second}, {n_det} detections after NMS")
+        print(f"  {where}: {n_pts:.0f} points (median) -> {cfg.infer_points or n_pts:.0f} "
+              f"network points, {cfg.num_proposals} proposals{second}")
         print(f"  preprocess (depth -> upright points) p50 {np.median(pre[name]) * 1000:.1f} ms")
-        print(f"  total over {args.runs} runs: p50 {np.percentile(ms, 50):.1f} ms  "
+        print(f"  total over {len(ms)} frames timed: p50 {np.percentile(ms, 50):.1f} ms  "
               f"p90 {np.percentile(ms, 90):.1f} ms  min {ms.min():.1f} ms")
 
 

@@ -9,10 +9,14 @@ the config's ``infer_points`` with an RNG seeded afresh per cloud, so the same c
 gives the same answer. Proposals below ``score_threshold`` are dropped, the rest go through
 oriented NMS (robocal.geometry.boxes.nms). A network with a second stage (``cfg.roi``) then
 judges and refines the best of them on the whole cloud (model/votenet.py), and NMS runs again.
+
+The Detector runs a copy of the network with each BatchNorm folded into the layer before it
+(``fold_batchnorm``): the same outputs to float rounding, less work per frame.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +24,8 @@ from typing import Any, overload
 
 import numpy as np
 import torch
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from robocal.errors import UsageError
 from robocal.geometry.boxes import T_from_box, nms
@@ -29,6 +35,31 @@ from robocal.model.profiles import RobotProfile
 from robocal.model.votenet import VoteNet, VoteNetConfig
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "husky_iiwa.pt"
+
+
+def fold_batchnorm(model: VoteNet) -> VoteNet:
+    """An inference copy of ``model``: every BatchNorm that follows a convolution or linear
+    layer in a Sequential (all of VoteNet's do: shared_mlp, the heads' fc) folded into it.
+
+    In eval mode BN is the affine map gamma (y - mean) / sqrt(var + eps) + beta of the
+    layer's output y = W x, so W and the bias absorb it: the same outputs to float rounding
+    (tests/test_votenet.py compares with the unfolded network), one pass over each feature
+    map fewer (about a tenth of a CPU frame's time, docs/benchmarks.md). A copy, so that a
+    caller's network (a training run's, say) keeps its BatchNorms and can still train.
+    """
+    model = copy.deepcopy(model).eval()
+    for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
+        for i in range(len(seq) - 1):
+            layer, bn = seq[i], seq[i + 1]
+            if isinstance(layer, nn.Conv1d | nn.Conv2d) and \
+                    isinstance(bn, nn.BatchNorm1d | nn.BatchNorm2d):
+                seq[i], seq[i + 1] = fuse_conv_bn_eval(layer, bn), nn.Identity()
+            elif isinstance(layer, nn.Linear) and isinstance(bn, nn.BatchNorm1d):
+                seq[i], seq[i + 1] = fuse_linear_bn_eval(layer, bn), nn.Identity()
+    left = [n for n, m in model.named_modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if left:  # a new layer pattern: fold it too rather than run half-folded networks
+        raise RuntimeError(f"BatchNorm not after a conv or linear layer: {left}")
+    return model
 
 
 @dataclass
@@ -44,7 +75,7 @@ class Detector:
     def __init__(self, model: VoteNet, profile: RobotProfile, device: str = "auto",
                  meta: dict[str, Any] | None = None) -> None:
         self.device = pick_device(device)
-        self.model = model.to(self.device).eval()
+        self.model = fold_batchnorm(model).to(self.device)
         self.profile = profile
         self.meta = meta or {}
 

@@ -432,3 +432,36 @@ def test_training_on_datasets_of_different_sensors(tmp_path: Path) -> None:
         Dataset.create(tmp_path / "c", pin, RobotProfile.from_dict(other))
         train([tmp_path / "a", tmp_path / "c"], "cpu", tmp_path / "run2", device="cpu",
               num_workers=0, model_overrides=_tiny_overrides(), progress=False)
+
+
+def test_fold_batchnorm_gives_the_unfolded_networks_outputs() -> None:
+    """The Detector's folded copy against the network as trained (the reference), on the
+    shipped weights: both stages, convolution and linear BatchNorms, trained statistics."""
+    from torch import nn
+
+    from robocal.model.checkpoint import load_checkpoint
+    from robocal.model.detector import DEFAULT_WEIGHTS, Detector, fold_batchnorm
+
+    model, _ = load_checkpoint(DEFAULT_WEIGHTS, "cpu")
+    n_bn = sum(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in model.modules())
+    folded = fold_batchnorm(model)
+    assert n_bn > 0
+    assert not any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in folded.modules())
+    # a copy: the caller's network keeps its BatchNorms and still trains
+    assert sum(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in model.modules()) == n_bn
+    assert Detector(model, load_profile("husky_iiwa"), device="cpu").model is not model
+
+    rng = np.random.default_rng(5)
+    cloud, _ = synthetic_scene(rng, True, model.cfg.infer_points)
+    xyz = torch.from_numpy(cloud.astype(np.float32))[None]
+    with torch.inference_mode():
+        want, got = model(xyz), folded(xyz)
+        assert want.keys() == got.keys()
+        for k in want:
+            torch.testing.assert_close(got[k], want[k], atol=2e-4, rtol=1e-4, msg=k)
+        boxes, scores = model.decode(want)
+        top = scores[0].argsort(descending=True)[:8]
+        refined = [m.refine(xyz, want["floor"], boxes[0, top], scores[0, top],
+                            torch.Generator().manual_seed(0)) for m in (model, folded)]
+    torch.testing.assert_close(refined[1][0], refined[0][0], atol=2e-4, rtol=1e-4)
+    torch.testing.assert_close(refined[1][1], refined[0][1], atol=2e-5, rtol=1e-4)
