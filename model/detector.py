@@ -44,8 +44,11 @@ def fold_batchnorm(model: VoteNet) -> VoteNet:
     In eval mode BN is the affine map gamma (y - mean) / sqrt(var + eps) + beta of the
     layer's output y = W x, so W and the bias absorb it: the same outputs to float rounding
     (tests/test_votenet.py compares with the unfolded network), one pass over each feature
-    map fewer (about a tenth of a CPU frame's time, docs/benchmarks.md). A copy, so that a
+    map fewer (5 to 9 % of a CPU frame's time, docs/benchmarks.md). A copy, so that a
     caller's network (a training run's, say) keeps its BatchNorms and can still train.
+    What it assumes, as VoteNet's layers are: each BN normalises its layer's output channels
+    (a Linear's BatchNorm1d sees (B, C) input), and no layer so folded is also called on its
+    own, outside its Sequential.
     """
     model = copy.deepcopy(model).eval()
     for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:

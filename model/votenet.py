@@ -82,7 +82,7 @@ class VoteNetConfig:
     # Inference.
     score_threshold: float = 0.05
     nms_iou: float = 0.25
-    nms_pre_max: int = 64  # NMS (a Python loop) only over the best this many
+    nms_pre_max: int = 64  # NMS only over the best this many (its IoU matrix grows as n^2)
     infer_seed: int = 0  # subsampling at inference is seeded, so a cloud gives one answer
     # Second stage (off in the weights before version 3): the best roi_proposals boxes after
     # NMS each take the points around them from the whole cloud, in the box's own frame, and

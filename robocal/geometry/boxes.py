@@ -84,8 +84,8 @@ def bev_intersection_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     pts = np.take_along_axis(pts, order[..., None], axis=1)
     valid = np.take_along_axis(valid, order, axis=1)
     # The invalid points (sorted last) repeat the first: zero-length edges closing the loop.
-    pts = np.where(valid[..., None], pts, pts[:, :1])
-    x, y = pts[..., 0], pts[..., 1]
+    pts = np.where(valid[..., None], pts, pts[:, :1]) - mean[:, None]  # about the mean:
+    x, y = pts[..., 0], pts[..., 1]  # the shoelace's rounding then does not grow with range
     area = 0.5 * np.abs((x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(axis=1))
     # Footprints that only touch (an edge or a corner in common) leave rounding's 1e-16 m^2:
     # they do not overlap, so that NMS at a zero threshold keeps both.
@@ -93,7 +93,10 @@ def bev_intersection_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def box_iou_3d_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(M,7), (M,7) boxes -> (M,) box_iou_3d of a[m] and b[m], vectorised."""
+    """(M,7), (M,7) boxes -> (M,) box_iou_3d of a[m] and b[m], vectorised.
+
+    Sizes must be positive (the Detector clamps its boxes' to 1 mm): the tolerances are
+    absolute (1e-9 m), exact to rounding for boxes from a millimetre to hundreds of metres."""
     a = np.asarray(a, dtype=np.float64).reshape(-1, 7)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 7)
     dz = np.clip(np.minimum(a[:, 2] + a[:, 5] / 2, b[:, 2] + b[:, 5] / 2)
@@ -112,14 +115,14 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.25) -> n
     """Oriented-box NMS; returns kept indices, best score first.
 
     Greedy: the best remaining box is kept and suppresses every remaining box whose IoU with
-    it exceeds the threshold. The IoUs of all pairs come from one vectorised pass
-    (box_iou_3d_pairs)."""
+    it exceeds the threshold. The IoUs of all ordered pairs come from one vectorised pass
+    (box_iou_3d_pairs), row i with box i first, as a loop from the kept box would compute
+    them (the IoU is symmetric only to rounding, 1e-15)."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     n = len(boxes)
-    i, j = np.triu_indices(n, k=1)
+    i, j = np.nonzero(~np.eye(n, dtype=bool))
     overlaps = np.zeros((n, n), dtype=bool)
     overlaps[i, j] = box_iou_3d_pairs(boxes[i], boxes[j]) > iou_threshold
-    overlaps |= overlaps.T
     keep: list[int] = []
     suppressed = np.zeros(n, dtype=bool)
     for idx in np.argsort(-np.asarray(scores), kind="stable"):
