@@ -16,11 +16,11 @@ server, it first asks glibc to keep freed memory (robocal/allocator.py; ``--defa
 leaves glibc's defaults, to compare).
 
 The block frame is not a scene: on it the first stage keeps one to four boxes, where a room
-with a robot in it keeps five to eight for the second stage to judge. ``--data DATASET`` times the frames of a rendered or recorded dataset
-instead (its first ``--frames``, each once per run, in its own sensor) and reports how many
-boxes the second stage judged. ``--unfolded`` also runs each checkpoint's network with its
-BatchNorms as trained (model/detector.py ``fold_batchnorm``), interleaved, to measure what
-folding them saves.
+with a robot in it keeps five to eight for the second stage to judge. ``--data DATASET``
+times the frames of a rendered or recorded dataset instead (its first ``--frames``, each
+once per run, in its own sensor) and reports how many boxes the second stage judged.
+``--unfolded`` also runs each checkpoint's network with its BatchNorms as trained
+(model/detector.py ``fold_batchnorm``), interleaved, to measure what folding them saves.
 """
 
 # ruff: noqa: E402
