@@ -27,6 +27,7 @@ once per run, in its own sensor) and reports how many boxes the second stage jud
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
 import time
@@ -96,11 +97,9 @@ def main() -> None:
             det.model.cfg = replace(det.cfg, score_threshold=0.0)
         dets.append((ck, det))
         if args.unfolded:
-            raw = Detector.load(ck, device=args.device)
-            model, _ = load_checkpoint(ck, raw.device)
-            raw.model = model.eval()  # as trained: BatchNorm layers run on their own
-            if args.worst_case:
-                raw.model.cfg = replace(raw.cfg, score_threshold=0.0)
+            raw = copy.copy(det)  # the same detector, its network as trained (BN unfolded)
+            raw.model, _ = load_checkpoint(ck, det.device)
+            raw.model.cfg = det.cfg
             dets.append((f"{ck} (BatchNorm unfolded)", raw))
     if not dets:
         torch.manual_seed(0)
@@ -119,24 +118,25 @@ def main() -> None:
         sensor = ds.sensor
         where = f"{len(frames)} frames of {args.data} ({sensor.width}x{sensor.height})"
 
-    def run_once(det: Detector, frame) -> tuple[float, float, int, int]:
-        sens, depth, T_wc, up = frame
+    def upright_points(frame) -> np.ndarray:
+        """Depth -> (N,3) points in the upright frame: p_upright = T_upright_camera p_camera."""
+        sens, depth, T_world_camera, up = frame
+        T_upright_camera = inv_T(T_world_upright(T_world_camera, up)) @ T_world_camera
+        return transform_points(T_upright_camera, sens.points(depth))
+
+    def run_once(det: Detector, frame) -> tuple[float, float]:
         t0 = time.perf_counter()
-        pts = sens.points(depth)  # (N,3) camera frame
-        T_wu = T_world_upright(T_wc, up)
-        pts_u = transform_points(inv_T(T_wu) @ T_wc, pts)
+        pts_u = upright_points(frame)
         t1 = time.perf_counter()
-        dets_ = det.detect(pts_u)
+        det.detect(pts_u)
         if det.device.type == "cuda":
             torch.cuda.synchronize()
         t2 = time.perf_counter()
-        return t1 - t0, t2 - t0, len(pts_u), len(dets_)
+        return t1 - t0, t2 - t0
 
-    def judged(det: Detector, frame) -> int:
-        """How many boxes the second stage judges on this frame (0 without one)."""
-        sens, depth, T_wc, up = frame
-        pts = transform_points(inv_T(T_world_upright(T_wc, up)) @ T_wc, sens.points(depth))
-        pts = pts[np.isfinite(pts).all(axis=1)].astype(np.float32)
+    def judged(det: Detector, pts_u: np.ndarray) -> int:
+        """How many boxes the second stage judges on this cloud (0 without one)."""
+        pts = pts_u[np.isfinite(pts_u).all(axis=1)].astype(np.float32)
         first, _ = det.first_stage([pts])[0]
         return min(len(first), det.cfg.roi_proposals) if det.cfg.roi else 0
 
@@ -149,12 +149,13 @@ def main() -> None:
     for _ in range(args.runs):
         for frame in frames:
             for name, det in dets:
-                a, b, _, _ = run_once(det, frame)
+                a, b = run_once(det, frame)
                 pre[name].append(a)
                 total[name].append(b)
-    for name, det in dets:  # outside the timing: what each frame held and made
-        n_pts = [run_once(det, f)[2] for f in frames]
-        shape[name] = (float(np.median(n_pts)), float(np.mean([judged(det, f) for f in frames])))
+    clouds = [upright_points(f) for f in frames]  # outside the timing: what each frame holds
+    for name, det in dets:
+        shape[name] = (float(np.median([len(c) for c in clouds])),
+                       float(np.mean([judged(det, c) for c in clouds])))
     print(f"torch threads {torch.get_num_threads()}  numba threads {numba_threads()}  "
           f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY')}  load {os.getloadavg()[0]:.2f}"
           f"{'  worst case (score threshold 0)' if args.worst_case else ''}"

@@ -14,13 +14,10 @@ from robocal.geometry.transforms import make_T, rot_z, wrap_angle, yaw_of
 
 def box_corners(box: np.ndarray) -> np.ndarray:
     """(7,) box -> (8, 3) corners: bottom face CCW from (+l/2, +w/2), then the top face."""
-    cx, cy, cz, l, w, h, yaw = box
-    x = np.array([1, -1, -1, 1]) * l / 2
-    y = np.array([1, 1, -1, -1]) * w / 2
-    c, s = np.cos(yaw), np.sin(yaw)
-    xy = np.stack([c * x - s * y + cx, s * x + c * y + cy], axis=1)
-    bottom = np.column_stack([xy, np.full(4, cz - h / 2)])
-    top = np.column_stack([xy, np.full(4, cz + h / 2)])
+    box = np.asarray(box, dtype=np.float64)
+    xy = footprints(box[None])[0]
+    bottom = np.column_stack([xy, np.full(4, box[2] - box[5] / 2)])
+    top = np.column_stack([xy, np.full(4, box[2] + box[5] / 2)])
     return np.concatenate([bottom, top])
 
 
@@ -141,15 +138,9 @@ def yaw_error(yaw_a: np.ndarray | float, yaw_b: np.ndarray | float) -> np.ndarra
 
 def points_in_box(points: np.ndarray, box: np.ndarray, margin: float = 0.0) -> np.ndarray:
     """(N,3) points, (7,) box -> (N,) bool: inside the box grown by ``margin`` on every side."""
-    c, s = np.cos(box[6]), np.sin(box[6])
-    d = points[:, :3] - box[:3]
-    lx = c * d[:, 0] + s * d[:, 1]
-    ly = -s * d[:, 0] + c * d[:, 1]
-    return (
-        (np.abs(lx) <= box[3] / 2 + margin)
-        & (np.abs(ly) <= box[4] / 2 + margin)
-        & (np.abs(d[:, 2]) <= box[5] / 2 + margin)
-    )
+    box = np.asarray(box, dtype=np.float64)
+    in_footprint = _inside(points[None, :, :2], box[None], margin)[0]
+    return in_footprint & (np.abs(points[:, 2] - box[2]) <= box[5] / 2 + margin)
 
 
 def box_from_T(T_frame_base: np.ndarray, center_base: np.ndarray, size: np.ndarray) -> np.ndarray:
