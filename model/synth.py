@@ -158,6 +158,14 @@ class SynthConfig:
     p_occluder: float = 0.25
     n_shelves: tuple[int, int] = (0, 3)  # tall shelving: side panels and 3-6 boards
     n_carts: tuple[int, int] = (0, 2)  # a tray on four thin legs, a lower shelf, a handle
+    # Sequences in which the robot stands among things, as a working robot does: beside a
+    # table, a shelf, a plant, a crate, a cart or a person, 3-40 cm off its box. Otherwise
+    # nothing stands within 0.85 m of the robot's box centre plus the object's own size
+    # (build_room's keep-out), a clear ring no real room keeps. 0 (the default) draws
+    # nothing, so sets rendered without it are unchanged.
+    p_crowded: float = 0.0
+    n_crowd: tuple[int, int] = (1, 4)
+    crowd_gap_m: tuple[float, float] = (0.03, 0.4)
 
     def __post_init__(self) -> None:
         if self.tof not in ("full", "basic"):
@@ -324,6 +332,7 @@ class Scene:
         self.surface: dict[int, tuple[str, int]] = {}
         self.people: list[Person] = []  # posed per frame by set_people
         self.occluders: list[int] = []  # the bodies of add_occluder's occluder
+        self.crowd: list[int] = []  # the bodies add_crowd set beside the robot
         self._render_setup()
 
     # -- camera model -------------------------------------------------------------------------
@@ -360,7 +369,7 @@ class Scene:
     def reset(self) -> None:
         self.p.resetSimulation(physicsClientId=self.cid)
         self.bodies, self.robot_parts, self.robot_joints = [], [], []
-        self.surface, self.people, self.occluders = {}, [], []
+        self.surface, self.people, self.occluders, self.crowd = {}, [], [], []
         self.floor = self._load("plane.urdf")
         self.surface[self.floor] = ("room", self.floor)
 
@@ -906,10 +915,11 @@ class RoomStreams:
     objects: np.random.Generator  # shelves and carts
     people: np.random.Generator
     occluder: np.random.Generator
+    crowd: np.random.Generator
 
     @classmethod
     def of(cls, seed: int, seq_index: int) -> RoomStreams:
-        return cls(*(np.random.default_rng([seed, seq_index, k]) for k in (2, 3, 4)))
+        return cls(*(np.random.default_rng([seed, seq_index, k]) for k in (2, 3, 4, 5)))
 
 
 def build_room(scene: Scene, plan: SequencePlan, rng: np.random.Generator,
@@ -942,6 +952,8 @@ def build_room(scene: Scene, plan: SequencePlan, rng: np.random.Generator,
         keep_out.append((T[:2, 3], 0.45))
     n_reserved = len(keep_out)  # the robot's and the camera's paths; objects follow
     occluder = add_occluder(scene, plan, extras.occluder, cfg, keep_out, n_reserved) \
+        if extras is not None else {}
+    crowd = add_crowd(scene, plan, extras.crowd, cfg, keep_out, n_reserved) \
         if extras is not None else {}
 
     def spot(radius: float, near_robot: bool = False) -> np.ndarray | None:
@@ -991,6 +1003,7 @@ def build_room(scene: Scene, plan: SequencePlan, rng: np.random.Generator,
         counts.update(add_hall_objects(scene, extras.objects, cfg, keep_out, room_xy))
         counts.update(add_people(scene, plan, extras.people, cfg, keep_out, room_xy))
         counts.update(occluder)
+        counts.update(crowd)
     if not plan.robot_present and cfg.p_decoy > 0 and rng.random() < cfg.p_decoy:
         add_decoy(scene, plan.robot_poses[0], rng)
         counts["decoys"] = 1
@@ -1231,6 +1244,121 @@ def add_occluder(scene: Scene, plan: SequencePlan, g: np.random.Generator, cfg: 
     else:
         scene.occluders.append(scene.add_compound(boxes, cyl, xy, yaw))
     return {"occluder": kind}
+
+
+def plant_parts(g: np.random.Generator) -> tuple[Boxes, Cylinders, np.ndarray]:
+    """A potted plant in its own frame: a pot, a few stems and 20-60 leaves (thin discs at
+    any angle), the sparse, ragged outline real offices put beside everything. Returns the
+    parts and (half x, half y, height)."""
+    pot_r, pot_h = g.uniform(0.1, 0.25), g.uniform(0.2, 0.45)
+    height = g.uniform(0.6, 1.8)
+    crown = g.uniform(0.2, 0.5)  # radius of the foliage
+    cyl: Cylinders = [(pot_r, pot_h, np.array([0.0, 0.0, pot_h / 2]), np.eye(3))]
+    for _ in range(int(g.integers(2, 6))):
+        top = np.array([*g.uniform(-0.6, 0.6, 2) * crown, g.uniform(0.5, 1.0) * height])
+        base = np.array([0.0, 0.0, pot_h])
+        axis = top - base
+        length = float(np.linalg.norm(axis))
+        cyl.append((0.01, length, (base + top) / 2, _R_z_to(axis / length)))
+    for _ in range(int(g.integers(20, 61))):
+        z = g.uniform(pot_h + 0.1 * (height - pot_h), height)
+        rr = crown * g.uniform(0.2, 1.0) * np.sqrt(max(0.05, 1.0 - ((z - 0.7 * height)
+                                                                    / height) ** 2))
+        a = g.uniform(-np.pi, np.pi)
+        c = np.array([rr * np.cos(a), rr * np.sin(a), z])
+        cyl.append((g.uniform(0.04, 0.12), 0.004, c,
+                    rot_z(g.uniform(-np.pi, np.pi)) @ rot_x(g.uniform(-1.2, 1.2))))
+    return [], cyl, np.array([crown, crown, height])
+
+
+def _R_z_to(d: np.ndarray) -> np.ndarray:
+    """A rotation taking z to the unit vector ``d`` (a cylinder along z turned along d)."""
+    return rot_z(float(np.arctan2(d[1], d[0]))) @ rot_y(float(np.arccos(np.clip(d[2], -1, 1))))
+
+
+CROWD = ("crate", "cabinet", "pole", "table", "cart", "shelf", "plant", "person")
+
+
+def add_crowd(scene: Scene, plan: SequencePlan, g: np.random.Generator, cfg: SynthConfig,
+              keep_out: list[tuple[np.ndarray, float]], n_reserved: int) -> dict:
+    """With probability ``p_crowded``, 1-4 things right beside the robot (``CROWD``).
+
+    Each stands off one side of the robot's box at the sequence's first pose (front, back,
+    left or right, anywhere along it), ``crowd_gap_m`` from it, turned square to it give or
+    take 10 degrees, and is kept only if its footprint meets none of the robot's boxes over
+    the sequence, keeps 0.4 m plus its size off the headset's path, and is clear of the
+    occluder. Placed after the occluder and before the furniture, inside the robot's own
+    keep-out, which the rest of the room still respects.
+    """
+    if cfg.p_crowded <= 0:
+        return {}
+    if g.random() >= cfg.p_crowded:
+        return {"crowd": []}
+    from robocal.geometry.boxes import bev_intersection_pairs
+
+    prof = scene.profile
+    c_base, half_box = prof.box_center_base[:2], np.asarray(prof.box_size[:2]) / 2
+    robot_boxes = np.array([[*(T[:2, :2] @ c_base + T[:2, 3]), 0.0, *prof.box_size,
+                             yaw_of(T)] for T in plan.robot_poses])
+    T0 = plan.robot_poses[0]
+    yaw0 = yaw_of(T0)
+    placed: list[str] = []
+    times = _frame_times(scene, plan)
+    for _ in range(int(g.integers(cfg.n_crowd[0], cfg.n_crowd[1] + 1))):
+        kind = CROWD[int(g.integers(len(CROWD)))]
+        dims = None
+        if kind == "person":
+            dims = PersonDims(float(g.uniform(*cfg.person_height_m)),
+                              float(g.uniform(0.85, 1.25)))
+            # Its footprint grown by 8 cm: a standing person sways and turns a little.
+            parts: tuple[Boxes, Cylinders, np.ndarray] = (
+                [], [], np.array([0.15 * dims.s + 0.08, 0.27 * dims.s + 0.08, dims.height]))
+        elif kind in ("crate", "cabinet"):
+            tall = kind == "cabinet"
+            half = np.array([g.uniform(0.2, 0.5), g.uniform(0.2, 0.6),
+                             g.uniform(0.5, 1.0) if tall else g.uniform(0.15, 0.5)])
+            parts = ([(half, np.array([0.0, 0.0, half[2]]))], [], half * [1, 1, 2])
+        elif kind == "pole":
+            r, h = g.uniform(0.04, 0.25), g.uniform(0.6, 2.2)
+            parts = ([], [(r, h, np.array([0.0, 0.0, h / 2]), np.eye(3))],
+                     np.array([r, r, h]))
+        else:
+            parts = {"table": table_parts, "cart": cart_parts, "shelf": shelf_parts,
+                     "plant": plant_parts}[kind](g)
+        boxes, cyl, ext = parts
+        radius = float(np.hypot(ext[0], ext[1]))
+        for _try in range(20):
+            side = int(g.integers(4))  # 0 front (+x), 1 back, 2 left (+y), 3 right
+            axis, sign = (0, 1.0) if side == 0 else (0, -1.0) if side == 1 else \
+                (1, 1.0) if side == 2 else (1, -1.0)
+            turn = float(g.integers(2)) * np.pi / 2 + g.normal(0, np.radians(10))
+            # Its half extent along the box side's normal and along the side.
+            hx = abs(np.cos(turn)) * ext[0] + abs(np.sin(turn)) * ext[1]
+            hy = abs(np.sin(turn)) * ext[0] + abs(np.cos(turn)) * ext[1]
+            h_n, h_t = (hx, hy) if axis == 0 else (hy, hx)
+            p = c_base.copy()
+            p[axis] += sign * (half_box[axis] + g.uniform(*cfg.crowd_gap_m) + h_n)
+            p[1 - axis] += g.uniform(-1, 1) * (half_box[1 - axis] + 0.5 * h_t)
+            xy = T0[:2, :2] @ p + T0[:2, 3]
+            yaw = yaw0 + turn
+            mine = np.array([[xy[0], xy[1], 0.0, 2 * ext[0], 2 * ext[1], 1.0, yaw]])
+            if (bev_intersection_pairs(np.repeat(mine, len(robot_boxes), 0), robot_boxes)
+                    .max() <= 1e-9
+                    and all(np.linalg.norm(xy - T[:2, 3]) > 0.4 + radius
+                            for T in plan.camera_poses)
+                    and _free(xy, keep_out[n_reserved:], radius)):
+                break
+        else:
+            continue
+        keep_out.append((xy, radius))
+        if dims is not None:
+            xy_k, heading, swing = person_motion(g, xy, times, False, cfg)
+            person = scene.add_person(dims, xy_k, heading - heading[0] + yaw, swing)
+            scene.crowd.extend(person.bodies.values())
+        else:
+            scene.crowd.append(scene.add_compound(boxes, cyl, xy, yaw))
+        placed.append(kind)
+    return {"crowd": placed}
 
 
 def _swap_xy(R: np.ndarray) -> np.ndarray:

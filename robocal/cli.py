@@ -262,6 +262,10 @@ def synth(
         help="Tall shelves per room, min max (default 0 3).")] = None,
     carts: Annotated[tuple[int, int] | None, typer.Option(
         help="Carts per room, min max (default 0 2).")] = None,
+    crowded: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="Share of sequences in which the robot stands among things: "
+                               "1-4 tables, shelves, plants, crates, carts or people 3-40 cm "
+                               "off its box (otherwise the room keeps clear of it).")] = 0.0,
     distance: Annotated[tuple[float, float] | None, typer.Option(
         help="Headset to robot, horizontal metres, min max (default 0.8 5.0).")] = None,
 ) -> None:
@@ -271,7 +275,7 @@ def synth(
     if tof not in ("full", "basic"):
         raise UsageError(f"--tof must be full or basic, got {tof!r}")
     over: dict = {"frames_per_sequence": frames_per_sequence, "p_decoy": decoys,
-                  "arm": arm.value, "tof": tof}
+                  "arm": arm.value, "tof": tof, "p_crowded": crowded}
     if robot_absent is not None:
         over["p_robot_absent"] = robot_absent
     if look_away is not None:

@@ -181,9 +181,40 @@ def test_an_occluder_hides_part_of_the_robot_never_all_of_it(scene: Scene) -> No
     assert totals[0] < 0.9 * totals[1], totals
 
 
+def test_the_crowd_stands_right_beside_the_robot_and_never_in_it(scene: Scene) -> None:
+    scene.cfg = SynthConfig(p_crowded=1.0, p_robot_absent=0.0, p_look_away=0.0,
+                            p_partial=0.0, p_occluder=0.0, distance_m=(2.0, 3.5))
+    prof = scene.profile
+    kinds: list[str] = []
+    near = 0
+    for seq in range(6):
+        for k, (frame, label) in enumerate(render_sequence(scene, seq, 21, 3, 0)):
+            if k == 0:
+                kinds += label.extra["scene"]["crowd"]
+            T_map_camera = T_from_list(label.extra["truth"]["T_map_world"]) \
+                @ frame.T_world_camera
+            T_map_base = T_from_list(label.extra["truth"]["T_map_base"])
+            dist, ids = scene.render(T_map_camera)
+            hit = np.isin(ids, scene.crowd) & np.isfinite(dist)
+            if not hit.any():
+                continue
+            p_camera = rays(scene.sensor)[hit] * dist[hit, None]
+            p_base = (np.linalg.inv(T_map_base) @ T_map_camera
+                      @ np.c_[p_camera, np.ones(len(p_camera))].T).T[:, :3]
+            lo = prof.box_center_base - prof.box_size / 2
+            hi = prof.box_center_base + prof.box_size / 2
+            # How far each crowd point lies outside the robot's box, in its footprint.
+            out = np.maximum(np.maximum(lo[:2] - p_base[:, :2], p_base[:, :2] - hi[:2]), 0)
+            gap = np.linalg.norm(out, axis=1)
+            assert gap.min() > 0.0, "a crowd object inside the robot's box"
+            near += gap.min() < 0.45
+    assert len(kinds) >= 6 and len(set(kinds)) >= 3, kinds
+    assert near >= 6  # frames in which something stands within 45 cm of the robot's box
+
+
 def test_same_seed_identical_files_with_every_new_feature_on(tmp_path) -> None:
     cfg = SynthConfig(frames_per_sequence=2, n_people=(2, 2), p_occluder=1.0,
-                      n_shelves=(1, 1), n_carts=(1, 1), distance_m=(2.5, 4.0))
+                      n_shelves=(1, 1), n_carts=(1, 1), distance_m=(2.5, 4.0), p_crowded=1.0)
     for name in ("a", "b"):
         generate(tmp_path / name, 4, seed=13, cfg=cfg)
     files = sorted(f.relative_to(tmp_path / "a") for f in (tmp_path / "a").rglob("*")
