@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robocal.geometry.boxes import bev_intersection_pairs
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import inv_T, make_T, rot_x, rot_y, rot_z, rpy_to_R, yaw_of
 from robocal.geometry.upright import R_zup_from_yup
@@ -1294,8 +1295,6 @@ def add_crowd(scene: Scene, plan: SequencePlan, g: np.random.Generator, cfg: Syn
         return {}
     if g.random() >= cfg.p_crowded:
         return {"crowd": []}
-    from robocal.geometry.boxes import bev_intersection_pairs
-
     prof = scene.profile
     c_base, half_box = prof.box_center_base[:2], np.asarray(prof.box_size[:2]) / 2
     robot_boxes = np.array([[*(T[:2, :2] @ c_base + T[:2, 3]), 0.0, *prof.box_size,
