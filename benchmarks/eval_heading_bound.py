@@ -53,19 +53,20 @@ TAUS_M = (0.02, 0.05)
 KS = (10, 30, 100)
 
 
-def T_base_turned(about_base: np.ndarray) -> np.ndarray:
+def T_turned_about(about_base: np.ndarray) -> np.ndarray:
     """The base turned 180 degrees about the vertical axis through ``about_base`` (x, y in
     the base frame): p' = R_pi (p - c) + c = R_pi p + 2 c."""
     return make_T(rot_z(np.pi), [2.0 * about_base[0], 2.0 * about_base[1], 0.0])
 
 
-def telling_pixels(obs: np.ndarray, robot: np.ndarray, live: np.ndarray, v_true: np.ndarray,
-                   v_turn: np.ndarray, lo: float, hi: float, tau: float) -> int:
+def telling_pixels(obs: np.ndarray, robot: np.ndarray, live: np.ndarray, v_turn: np.ndarray,
+                   lo: float, hi: float, tau: float) -> int:
     """Pixels that tell the true pose from the turned-round one (module docstring).
 
     obs (H,W) the frame's depth in metres (0: no return); robot (H,W) its robot_mask; live
-    (H,W) pixels the sensor ever returns on; v_true, v_turn (H,W) the two renders' depth
-    values in the sensor's kind (inf: no robot there); lo, hi the sensor's range."""
+    (H,W) pixels the sensor ever returns on; v_turn (H,W) the turned robot's render, depth
+    values in the sensor's kind (inf: no robot there); lo, hi the sensor's range. The true
+    pose's render is not needed: the frame itself shows it."""
     in_range = (obs >= lo) & (obs <= hi)
     seen = robot & in_range
     turn_here = np.isfinite(v_turn) & (v_turn >= lo) & (v_turn <= hi)
@@ -79,14 +80,12 @@ def main() -> None:
     ap.add_argument("data", nargs="+", type=Path)
     ap.add_argument("--profile", default="husky_iiwa")
     ap.add_argument("--min-points", type=int, default=100)
-    ap.add_argument("--about", choices=("base", "box"), default="base",
-                    help="turn about the base origin (default) or the box's centre")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     from robocal.model.synth import Scene, SynthConfig
 
     profile = load_profile(args.profile)
-    T_turn = T_base_turned(profile.box_center_base if args.about == "box" else np.zeros(3))
+    T_base_turned = T_turned_about(np.zeros(3))  # about the base origin
     rows: list[dict] = []
     t0 = time.perf_counter()
     for root in args.data:
@@ -113,7 +112,7 @@ def main() -> None:
             T_map_camera = T_map_world @ fr.T_world_camera
             scene.set_joints(label.extra.get("joints", {}))
             vals = []
-            for T in (T_map_base, T_map_base @ T_turn):
+            for T in (T_map_base, T_map_base @ T_base_turned):
                 scene.set_robot_pose(T)
                 dist, hit_ids = scene.render(T_map_camera)
                 hit = np.isin(hit_ids, list(scene.robot_ids)) & np.isfinite(dist)
@@ -130,8 +129,7 @@ def main() -> None:
                                    else None}}
             for tau in TAUS_M:
                 row[f"telling_tau{int(tau * 100)}cm"] = telling_pixels(
-                    obs, fr.robot_mask, live, vals[0], vals[1], sensor.min_m, sensor.max_m,
-                    tau)
+                    obs, fr.robot_mask, live, vals[1], sensor.min_m, sensor.max_m, tau)
             rows.append(row)
         scene.p.disconnect(physicsClientId=scene.cid)
         print(f"{root}: {sum(r['data'] == str(root) for r in rows)} robots "

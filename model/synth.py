@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robocal.geometry.boxes import bev_intersection_pairs
+from robocal.geometry.boxes import bev_intersection_pairs, box_from_T
 from robocal.geometry.sensors import Sensor
 from robocal.geometry.transforms import inv_T, make_T, rot_x, rot_y, rot_z, rpy_to_R, yaw_of
 from robocal.geometry.upright import R_zup_from_yup
@@ -1297,8 +1297,8 @@ def add_crowd(scene: Scene, plan: SequencePlan, g: np.random.Generator, cfg: Syn
         return {"crowd": []}
     prof = scene.profile
     c_base, half_box = prof.box_center_base[:2], np.asarray(prof.box_size[:2]) / 2
-    robot_boxes = np.array([[*(T[:2, :2] @ c_base + T[:2, 3]), 0.0, *prof.box_size,
-                             yaw_of(T)] for T in plan.robot_poses])
+    robot_boxes = np.array([box_from_T(T_map_base, prof.box_center_base, prof.box_size)
+                            for T_map_base in plan.robot_poses])
     T0 = plan.robot_poses[0]
     yaw0 = yaw_of(T0)
     placed: list[str] = []
@@ -1328,16 +1328,14 @@ def add_crowd(scene: Scene, plan: SequencePlan, g: np.random.Generator, cfg: Syn
         radius = float(np.hypot(ext[0], ext[1]))
         for _try in range(20):
             side = int(g.integers(4))  # 0 front (+x), 1 back, 2 left (+y), 3 right
-            axis, sign = (0, 1.0) if side == 0 else (0, -1.0) if side == 1 else \
-                (1, 1.0) if side == 2 else (1, -1.0)
+            axis, sign = side // 2, 1.0 - 2.0 * (side % 2)
             turn = float(g.integers(2)) * np.pi / 2 + g.normal(0, np.radians(10))
-            # Its half extent along the box side's normal and along the side.
-            hx = abs(np.cos(turn)) * ext[0] + abs(np.sin(turn)) * ext[1]
-            hy = abs(np.sin(turn)) * ext[0] + abs(np.cos(turn)) * ext[1]
-            h_n, h_t = (hx, hy) if axis == 0 else (hy, hx)
+            # Its half extents along the base's x and y, turned as it stands.
+            c, s = abs(np.cos(turn)), abs(np.sin(turn))
+            half = np.array([c * ext[0] + s * ext[1], s * ext[0] + c * ext[1]])
             p = c_base.copy()
-            p[axis] += sign * (half_box[axis] + g.uniform(*cfg.crowd_gap_m) + h_n)
-            p[1 - axis] += g.uniform(-1, 1) * (half_box[1 - axis] + 0.5 * h_t)
+            p[axis] += sign * (half_box[axis] + g.uniform(*cfg.crowd_gap_m) + half[axis])
+            p[1 - axis] += g.uniform(-1, 1) * (half_box[1 - axis] + 0.5 * half[1 - axis])
             xy = T0[:2, :2] @ p + T0[:2, 3]
             yaw = yaw0 + turn
             mine = np.array([[xy[0], xy[1], 0.0, 2 * ext[0], 2 * ext[1], 1.0, yaw]])

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from robocal.geometry.sensors import Sensor
-from robocal.geometry.transforms import T_from_list
+from robocal.geometry.transforms import T_from_list, inv_T, transform_points
 from robocal.model.profiles import load_profile
 from robocal.model.synth import (
     Scene,
@@ -199,8 +199,7 @@ def test_the_crowd_stands_right_beside_the_robot_and_never_in_it(scene: Scene) -
             if not hit.any():
                 continue
             p_camera = rays(scene.sensor)[hit] * dist[hit, None]
-            p_base = (np.linalg.inv(T_map_base) @ T_map_camera
-                      @ np.c_[p_camera, np.ones(len(p_camera))].T).T[:, :3]
+            p_base = transform_points(inv_T(T_map_base) @ T_map_camera, p_camera)
             lo = prof.box_center_base - prof.box_size / 2
             hi = prof.box_center_base + prof.box_size / 2
             # How far each crowd point lies outside the robot's box, in its footprint.
