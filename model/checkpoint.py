@@ -127,15 +127,18 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
 
 
 # Config fields that only change how inference runs the trained weights, so an export may set
-# them (chosen on validation after training): the second stage's heading hypotheses.
-INFERENCE_FIELDS = ("roi_turns",)
+# them (chosen on validation after training): the second stage's heading hypotheses, and the
+# points each head's crop draws (a PointNet pools over any number of them; stacking keeps each
+# head's own, roi_points the first's and roi2_points the second's).
+INFERENCE_FIELDS = ("roi_turns", "roi_points", "roi2_points")
 
 
 # Config fields a head stacked after another (``then``) may differ in: its own shape, and how
 # inference runs the first head (the cascade runs the second once, on the first's boxes, with
 # the first's proposals and score mode). Every other field, the profile and every first-stage
 # tensor must be the same: the crop, the floor, the points the head was trained on.
-_OWN_HEAD_FIELDS = ("roi_groups", "roi_proposals", "roi_score", "roi_turns", "roi_iters")
+_OWN_HEAD_FIELDS = ("roi_groups", "roi_proposals", "roi_score", "roi_turns", "roi_iters",
+                    "roi_points")
 
 
 def _first_stage(state: dict[str, Any]) -> dict[str, Any]:
@@ -173,7 +176,8 @@ def _stack_head(ckpt: dict[str, Any], path: str | Path, then: str | Path) -> Non
         raise UsageError(f"{then} cannot follow {path}: {why}")
     ckpt["model"] = {**ckpt["model"], **{"roi2." + k[4:]: v for k, v in other["model"].items()
                                          if k.startswith("roi.")}}
-    ckpt["config"] = {**ckpt["config"], "roi2": True, "roi2_groups": b.roi_groups}
+    ckpt["config"] = {**ckpt["config"], "roi2": True, "roi2_groups": b.roi_groups,
+                      "roi2_points": 0 if b.roi_points == a.roi_points else b.roi_points}
     meta_b = other.get("meta", {})
     ckpt["meta"] = {**ckpt.get("meta", {}), "roi2": {
         **meta_b.get("roi", {}), "roi_saved_at": meta_b.get("roi_saved_at"), "from": str(then)}}
@@ -224,7 +228,7 @@ def _graft_heads(ckpt: dict[str, Any], path: str | Path, heads_from: str | Path)
 def export_weights(checkpoint: str | Path, out: str | Path,
                    inference: dict[str, Any] | None = None,
                    then: str | Path | None = None,
-                   heads_from: str | Path | None = None) -> Path:
+                   heads_from: str | Path | None = None, no_heads: bool = False) -> Path:
     """Strip a training checkpoint to what inference needs (no optimiser state): to ship.
 
     inference: INFERENCE_FIELDS to set in the exported config (UsageError for others, or for
@@ -236,6 +240,16 @@ def export_weights(checkpoint: str | Path, out: str | Path,
         ckpt.pop(k, None)
     if then is not None and heads_from is not None:
         raise UsageError("--then and --heads-from: one at a time (graft a cascade whole)")
+    if no_heads:
+        if then is not None or heads_from is not None or inference:
+            raise UsageError("--no-heads writes a first stage alone: nothing to stack, graft "
+                             "or set on it")
+        if not ckpt["config"].get("roi"):
+            raise UsageError(f"{checkpoint}: a first stage alone already")
+        ckpt["model"] = _first_stage(ckpt["model"])
+        ckpt["config"] = {**ckpt["config"], "roi": False, "roi2": False}
+        ckpt["meta"] = {k: v for k, v in ckpt.get("meta", {}).items()
+                        if k not in ("roi", "roi_saved_at", "roi2", "heads_from")}
     if then is not None:
         _stack_head(ckpt, checkpoint, then)
     if heads_from is not None:
@@ -245,6 +259,8 @@ def export_weights(checkpoint: str | Path, out: str | Path,
             raise UsageError(f"{k}: not an inference setting (one of {list(INFERENCE_FIELDS)})")
         if k.startswith("roi_") and not ckpt["config"].get("roi"):
             raise UsageError(f"{checkpoint}: no second stage, so {k} means nothing")
+        if k.startswith("roi2_") and not ckpt["config"].get("roi2"):
+            raise UsageError(f"{checkpoint}: no second head, so {k} means nothing")
         try:
             ckpt["config"] = VoteNetConfig.from_dict({**ckpt["config"], k: v}).to_dict()
         except ValueError as e:

@@ -55,6 +55,11 @@ class CropConfig:
     # frames), outside what 12-degree jitter and flips teach the head to correct. 0 in
     # version 3's crops; version 4's recipe uses 0.3.
     any_yaw_prob: float = 0.0
+    # Points per crop (0: the checkpoint's roi_points). The head trained on them runs with
+    # as many: a denser crop keeps more of the few pixels that tell a robot's front from its
+    # back (docs/model-card.md, "What the depth shows of the heading"). Candidate H
+    # (tenth session): 2048.
+    points: int = 0
     seed: int = 0
 
 
@@ -106,7 +111,7 @@ def build_crops(data: Sequence[str | Path], checkpoint: str | Path | None, out_d
     if len(passes) != len(data):
         raise ValueError("passes: one count per dataset")
     det = Detector.load(checkpoint, device="cpu")
-    cfg = det.cfg
+    cfg = replace(det.cfg, roi_points=ccfg.points) if ccfg.points else det.cfg
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
@@ -116,7 +121,7 @@ def build_crops(data: Sequence[str | Path], checkpoint: str | Path | None, out_d
         files.append(path)
         if path.exists():  # a rerun goes on, with the same settings only
             with np.load(path) as z:
-                had = json.loads(str(z["crop_config"]))
+                had = {"points": 0, **json.loads(str(z["crop_config"]))}  # before points
             if had != asdict(ccfg):
                 raise ValueError(f"{path} holds crops made with other settings ({had}); "
                                  "choose a new --out")
@@ -193,6 +198,10 @@ def load_crops(files: Sequence[str | Path]) -> dict[str, np.ndarray]:
     parts = [p for p in parts if p["feats"].ndim == 3]
     if not parts:
         raise ValueError("no crops in the given files")
+    if len({p["feats"].shape[-1] for p in parts}) > 1:
+        raise ValueError("crops of different sizes (points per crop: "
+                         f"{sorted({int(p['feats'].shape[-1]) for p in parts})}): one head "
+                         "trains on one size")
     out = {k: np.concatenate([p[k] for p in parts]) for k in
            ("feats", "count", "boxes", "gt", "label", "score1", "frame")}
     out["source"] = np.concatenate([np.full(len(p["label"]), k) for k, p in enumerate(parts)])
@@ -234,7 +243,12 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
     if cfg.roi and cfg.roi_groups != rcfg.roi_groups:
         log(f"{checkpoint} has a head with roi_groups {cfg.roi_groups}: training goes on with "
             f"it (roi_groups {rcfg.roi_groups} ignored)")
-    cfg = cfg if cfg.roi else replace(cfg, roi=True, roi_groups=rcfg.roi_groups)
+    points = int(data["feats"].shape[-1])  # the crops' K: a new head runs with as many
+    if cfg.roi and cfg.roi_points != points:
+        raise ValueError(f"{checkpoint}'s head crops {cfg.roi_points} points, the crops hold "
+                         f"{points}: train a new head on a first stage alone")
+    cfg = cfg if cfg.roi else replace(cfg, roi=True, roi_groups=rcfg.roi_groups,
+                                      roi_points=points)
     # Point dropout keeps the first keep_min * K slots of a crop and repeats them; centres
     # beyond those would be repeats in training and not at inference.
     if cfg.roi_groups > rcfg.keep_min * cfg.roi_points:

@@ -113,6 +113,10 @@ class VoteNetConfig:
     # before version 4; `robocal export A --then B` stacks B's head after A's.
     roi2: bool = False
     roi2_groups: int = 0
+    # Points the second head's crop draws (0: roi_points, as before the tenth session): a
+    # cascade may stack a head trained on 512 behind one trained on 2048; each draws what it
+    # was trained on.
+    roi2_points: int = 0
     # "product": the second stage's probability times the first stage's score; "roi": the
     # second stage's alone. Measured on the validation set (seed 12000, 200 frames): AP@0.5
     # 0.940 against 0.939, robot-free frames fired on 0 of 33 against 5 (docs/model-card.md).
@@ -142,8 +146,9 @@ class VoteNetConfig:
                              f"{self.roi_group_mlp}")
         if self.roi2 and not self.roi:
             raise ValueError("roi2 (a second head) needs roi (the first)")
-        if self.roi2_groups < 0:
-            raise ValueError(f"roi2_groups must be >= 0, got {self.roi2_groups}")
+        if self.roi2_groups < 0 or self.roi2_points < 0:
+            raise ValueError(f"roi2_groups and roi2_points must be >= 0, got "
+                             f"{self.roi2_groups}, {self.roi2_points}")
         if self.roi_score not in ("roi", "product"):
             raise ValueError(f"roi_score must be 'roi' or 'product', got {self.roi_score!r}")
 
@@ -569,7 +574,9 @@ class VoteNet(nn.Module):
             boxes = refined if T == 1 else fuse_turns(refined.view(M, T, 7), p)
         p = p.mean(-1)
         if self.roi2 is not None:
-            feats, count = roi_crop(xyz, floor, boxes[None], self.cfg, generator)
+            cfg2 = replace(self.cfg, roi_points=self.cfg.roi2_points) if self.cfg.roi2_points \
+                else self.cfg
+            feats, count = roi_crop(xyz, floor, boxes[None], cfg2, generator)
             out = self.roi2(feats[0], count[0])
             boxes = roi_apply(boxes, out)
             p = p * torch.sigmoid(out[:, 0])

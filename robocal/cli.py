@@ -557,6 +557,9 @@ def crops(
     any_yaw: Annotated[float, typer.Option(
         min=0.0, max=1.0, help="Share of the jittered boxes given any heading (version 3: 0; "
                                "version 4: 0.3).")] = 0.0,
+    points: Annotated[int, typer.Option(
+        min=0, help="Points per crop (0: the checkpoint's roi_points, 512 in versions 3 to 5; "
+                    "a head trained on these crops runs with as many).")] = 0,
 ) -> None:
     """Crop every frame's first-stage proposals (and jittered true boxes) for train-roi."""
     for d in data:
@@ -576,7 +579,8 @@ def crops(
     total = sum(len(Dataset(d)) * k for d, k in zip(data, n_pass, strict=True))
     with Progress() as bar:
         task = bar.add_task("cropping", total=total)
-        ccfg = CropConfig(seed=seed, jitter_boxes=jitter_boxes, any_yaw_prob=any_yaw)
+        ccfg = CropConfig(seed=seed, jitter_boxes=jitter_boxes, any_yaw_prob=any_yaw,
+                          points=points)
         with _refused(ValueError):  # an existing crops file made with other settings
             files = build_crops(data, checkpoint, out, passes=n_pass, ccfg=ccfg,
                                 progress=lambda n: bar.advance(task, n))
@@ -625,18 +629,28 @@ def export(
     roi_turns: Annotated[int | None, typer.Option(
         min=1, help="Heading hypotheses per proposal in the second stage (default: the "
                     "checkpoint's; version 4 ships 1).")] = None,
+    roi_points: Annotated[int | None, typer.Option(
+        min=1, help="Points the first head's crop draws, and the second's where it has no "
+                    "roi2_points of its own (default: the checkpoint's).")] = None,
+    roi2_points: Annotated[int | None, typer.Option(
+        min=1, help="Points the second head's crop draws (default: the checkpoint's).")] = None,
     then: Annotated[Path | None, typer.Option(
         help="A checkpoint on the same first stage whose head runs after this one's, once, "
              "on its boxes (a cascade: version 4 is v4's head, then version 3's).")] = None,
     heads_from: Annotated[Path | None, typer.Option(
         help="Weights whose second stage (heads) goes on this first stage: a first stage "
              "retrained under heads trained before it.")] = None,
+    no_heads: Annotated[bool, typer.Option(
+        "--no-heads", help="Write the first stage alone, without its heads: what a new head "
+                           "trains on (robocal train-roi).")] = False,
 ) -> None:
     """Strip a training checkpoint to inference weights (what model/weights/ ships)."""
     from robocal.model.checkpoint import export_weights  # UsageError for a bad checkpoint
 
-    inference = {} if roi_turns is None else {"roi_turns": roi_turns}
-    path = export_weights(checkpoint, out, inference, then=then, heads_from=heads_from)
+    inference = {k: v for k, v in (("roi_turns", roi_turns), ("roi_points", roi_points),
+                                   ("roi2_points", roi2_points)) if v is not None}
+    path = export_weights(checkpoint, out, inference, then=then, heads_from=heads_from,
+                          no_heads=no_heads)
     typer.echo(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")
 
 

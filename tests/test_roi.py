@@ -765,7 +765,59 @@ def test_export_sets_the_heading_hypotheses_and_refuses_what_it_cannot(
                                "--roi-turns", "4"), "no second stage")
     assert not (tmp_path / "x.pt").exists()
     with pytest.raises(UsageError, match="not an inference setting"):
-        export_weights(roi_run.best, tmp_path / "y.pt", {"roi_points": 64})
+        export_weights(roi_run.best, tmp_path / "y.pt", {"roi_margin_xy": 0.5})
+
+
+def test_denser_crops_train_a_head_that_runs_on_as_many_points(
+    roi_run: RoiRun, tmp_path: Path
+) -> None:
+    """CropConfig.points crops K points whatever the first stage's roi_points; a new head
+    trained on them runs with K; a head trained on one K does not go on training on
+    another; stacked, each head draws its own (export --roi-points, --roi2-points set them)."""
+    from tests.test_cli import robocal
+
+    base_k = Detector.load(roi_run.first, device="cpu").cfg.roi_points
+    k = 2 * base_k
+    (dense,) = build_crops([roi_run.data], roi_run.first, tmp_path / "crops",
+                           ccfg=replace(CCFG, points=k))
+    c = load_crops([dense])
+    assert c["feats"].shape[1:] == (ROI_IN, k)
+    sparse = load_crops(roi_run.crops)  # the same frames, boxes and labels, fewer points
+    np.testing.assert_array_equal(c["boxes"], sparse["boxes"])
+    np.testing.assert_array_equal(c["label"], sparse["label"])
+    np.testing.assert_array_equal(c["count"], sparse["count"])
+    best = _train_quickly(tmp_path / "crops", roi_run.first, tmp_path / "run")
+    model, _ = load_checkpoint(best)
+    assert model.cfg.roi_points == k and model.cfg.roi
+    with pytest.raises(ValueError, match=f"crops {base_k} points, the crops hold {k}"):
+        _train_quickly(tmp_path / "crops", roi_run.best, tmp_path / "run2")
+    with pytest.raises(ValueError, match="crops of different sizes"):
+        load_crops([dense, *roi_run.crops])
+    # The sparse head stacks behind the dense one and draws its own K; export sets either.
+    det = Detector.load(export_weights(best, tmp_path / "cascade.pt", then=roi_run.best))
+    assert (det.cfg.roi_points, det.cfg.roi2_points) == (k, base_k)
+    cloud = Dataset(roi_run.data).sample(0).points
+    ((first, floor),) = det.first_stage([cloud])
+    boxes = torch.tensor(np.stack([d.box for d in first[: det.cfg.roi_proposals]]),
+                         dtype=torch.float32)
+    xyz, fl = torch.from_numpy(cloud)[None], torch.tensor([floor])
+    g = torch.Generator().manual_seed(det.cfg.infer_seed)
+    feats, count = roi_crop(xyz, fl, boxes[None], det.cfg, g)
+    assert feats.shape[-1] == k
+    b1 = roi_apply(boxes, det.model.roi(feats[0], count[0]))
+    feats2, count2 = roi_crop(xyz, fl, b1[None], replace(det.cfg, roi_points=base_k), g)
+    b2 = roi_apply(b1, det.model.roi2(feats2[0], count2[0]))
+    with torch.no_grad():
+        got, _ = det.model.refine(xyz, fl, boxes, torch.ones(len(boxes)),
+                                  torch.Generator().manual_seed(det.cfg.infer_seed))
+    torch.testing.assert_close(got, b2)
+    res = robocal("export", str(tmp_path / "cascade.pt"), str(tmp_path / "k.pt"),
+                  "--roi-points", str(base_k), "--roi2-points", str(k))
+    assert res.returncode == 0, res.stderr
+    assert read_checkpoint(tmp_path / "k.pt")["config"] == {
+        **read_checkpoint(tmp_path / "cascade.pt")["config"], "roi_points": base_k,
+        "roi2_points": k}
+    assert isinstance(det.detect(Dataset(roi_run.data).sample(0).points), list)
 
 
 def test_export_then_stacks_a_head_on_the_same_first_stage(
@@ -834,7 +886,8 @@ def test_export_heads_from_grafts_version_4s_heads_onto_a_first_stage(tmp_path: 
     res = robocal("export", str(v2), str(out), "--heads-from", str(V4))
     assert res.returncode == 0, res.stderr
     got, v4 = read_checkpoint(out), read_checkpoint(V4)
-    assert got["config"] == v4["config"]
+    # (as configs: a field added since version 4 was saved reads as its default)
+    assert VoteNetConfig.from_dict(got["config"]) == VoteNetConfig.from_dict(v4["config"])
     assert got["model"].keys() == v4["model"].keys()
     for k, v in v4["model"].items():
         assert torch.equal(got["model"][k], v), k
@@ -867,6 +920,38 @@ def test_export_heads_from_grafts_version_4s_heads_onto_a_first_stage(tmp_path: 
     with pytest.raises(UsageError, match="one at a time"):
         export_weights(v2, bad, then=V4, heads_from=V4)
     assert not bad.exists()
+
+
+def test_export_no_heads_gives_the_first_stage_that_the_heads_graft_back_onto(
+    tmp_path: Path,
+) -> None:
+    """--no-heads strips version 5 to its first stage (its heads' tensors gone, roi off,
+    every first-stage tensor kept); grafting version 5's heads back gives version 5."""
+    from tests.test_cli import assert_usage_error, robocal
+
+    first = tmp_path / "first.pt"
+    res = robocal("export", str(DEFAULT_WEIGHTS), str(first), "--no-heads")
+    assert res.returncode == 0, res.stderr
+    got, v5 = read_checkpoint(first), read_checkpoint(DEFAULT_WEIGHTS)
+    assert not got["config"]["roi"] and not got["config"]["roi2"]
+    assert not any(k.startswith(("roi.", "roi2.")) for k in got["model"])
+    assert "roi" not in got["meta"] and "heads_from" not in got["meta"]
+    for k, v in got["model"].items():
+        assert torch.equal(v, v5["model"][k]), k
+    model, _ = load_checkpoint(first)  # strict: loads as a first stage alone
+    assert model.roi is None and model.roi2 is None
+    back = export_weights(first, tmp_path / "back.pt", heads_from=DEFAULT_WEIGHTS)
+    again = read_checkpoint(back)
+    assert VoteNetConfig.from_dict(again["config"]) == VoteNetConfig.from_dict(v5["config"])
+    assert again["model"].keys() == v5["model"].keys()
+    for k, v in v5["model"].items():
+        assert torch.equal(again["model"][k], v), k
+    # Refused, nothing written: a first stage alone already; with anything to put on it.
+    assert_usage_error(robocal("export", str(first), str(tmp_path / "x.pt"), "--no-heads"),
+                       "a first stage alone already")
+    with pytest.raises(UsageError, match="nothing to stack"):
+        export_weights(DEFAULT_WEIGHTS, tmp_path / "x.pt", {"roi_points": 1024}, no_heads=True)
+    assert not (tmp_path / "x.pt").exists()
 
 
 def test_train_roi_ignores_build_crops_temporary_files(roi_run: RoiRun, tmp_path: Path) -> None:

@@ -1,0 +1,58 @@
+"""benchmarks/compare_ap.py: the paired bootstrap the model card's comparisons quote."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+from robocal.model.evaluate import FrameResult, compute_metrics
+
+_spec = importlib.util.spec_from_file_location(
+    "compare_ap", Path(__file__).parents[1] / "benchmarks" / "compare_ap.py")
+compare_ap = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(compare_ap)
+
+BOX = np.array([1.0, 2.0, 0.62, 1.31, 0.70, 1.24, 0.3])
+
+
+def _frames(rng: np.random.Generator, n: int, p_found: float) -> list[FrameResult]:
+    """n frames of one robot each: found (a box on it, facing its way) with p_found, else a
+    box 3 m off; scores random, so the ranking mixes hits and misses."""
+    out = []
+    for _ in range(n):
+        box = BOX.copy()
+        if rng.random() >= p_found:
+            box[0] += 3.0
+        out.append(FrameResult(boxes=box[None], scores=rng.random(1), gt=BOX[None],
+                               gt_hard=np.zeros(1, bool)))
+    return out
+
+
+def test_the_pooled_ap_is_the_evaluation_s_and_a_detector_equals_itself() -> None:
+    rng = np.random.default_rng(0)
+    sets = [_frames(rng, 40, 0.9), _frames(rng, 25, 0.3)]
+    out = compare_ap.compare(sets, sets, resamples=200)
+    for k, s in (("set 0", sets[0]), ("set 1", sets[1]), ("pooled", sets[0] + sets[1])):
+        want = compute_metrics(s, np.array([0.155, 0.0, 0.62])).ap50
+        assert out[k]["ap_a"] == out[k]["ap_b"] == want
+        assert out[k]["diff"] == out[k]["diff_lo"] == out[k]["diff_hi"] == 0.0
+        assert out[k]["p_b_better"] == 0.0
+        assert out[k]["ap_a_lo"] <= want <= out[k]["ap_a_hi"]
+    assert out["pooled"]["frames"] == 65
+
+
+def test_a_detector_that_finds_more_is_better_in_every_resample_and_order_matters() -> None:
+    rng = np.random.default_rng(1)
+    a = _frames(rng, 60, 0.5)
+    b = [FrameResult(boxes=BOX[None], scores=r.scores, gt=r.gt, gt_hard=r.gt_hard) for r in a]
+    out = compare_ap.compare([a], [b], resamples=300)["set 0"]
+    assert out["ap_b"] == 1.0 and out["diff"] > 0.3
+    assert out["diff_lo"] > 0 and out["p_b_better"] == 1.0
+    try:
+        compare_ap.compare([a], [b[:-1]], resamples=10)
+    except ValueError as e:
+        assert "same frames" in str(e)
+    else:
+        raise AssertionError("frames of different sets were compared")
