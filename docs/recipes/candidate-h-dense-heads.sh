@@ -52,7 +52,16 @@ wait
 robocal export $W/v5-first-stage.pt $W/v3-head-on-v5.pt --heads-from model/weights/husky_iiwa-v3.pt
 robocal export $W/run_h_g128/best.pt $W/candidate-h.pt --then $W/v3-head-on-v5.pt
 
-# Judged: both held-out draws, and the paired bootstrap against version 5.
+# Judged: both held-out draws, and the paired bootstrap against version 5. The fresh draw is
+# the held-out one (docs/model-card.md, "Held-out sets") with seeds 9801-9805; the sets files
+# name the directories as they were here (/tmp/v10/fresh, /tmp/v10/comp10; the first draw
+# /tmp/v2/heldout and /tmp/ds).
+F=$W/fresh
+robocal composite --out $F/composites --split heldout --kind composites --per-frame 3 --seed 9805
+s $F/r_real --frames 200 --seed 9801 --arm random --lut $L
+s $F/r_jit1 --frames 200 --seed 9802 --arm random --lut $L --lens-jitter-deg 1
+s $F/r_jit2 --frames 200 --seed 9803 --arm random --lens-jitter-deg 1
+s $F/r_nom --frames 100 --seed 9804 --arm random
 python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets.json --checkpoint $W/candidate-h.pt \
   --names "candidate H" --json $W/candidate-h-heldout.json
 python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets-fresh.json --checkpoint $W/candidate-h.pt \
@@ -62,4 +71,11 @@ python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-two-draws.json \
   --set "composited real backgrounds (held-out frames, seed 9705)" \
   --set "randomised held-out, fresh draw: synth-3, 4 lenses (seeds 9801-9804)" \
   --set "composited real backgrounds, fresh draw (held-out frames, seed 9805)" \
+  --checkpoint $V5 --checkpoint $W/candidate-h.pt --names v5 H --cache $W/frames \
+  --json $W/compare-both-draws.json
+# A third draw of the held-out composites, 10 placements per frame (590 robots), made after
+# the two above had been read: H - v5 -0.036 [-0.067, -0.005].
+robocal composite --out $W/comp10 --split heldout --kind composites --per-frame 10 --seed 9905
+python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-fresh.json \
+  --set "composited real backgrounds, 10 placements per held-out frame (seed 9905)" \
   --checkpoint $V5 --checkpoint $W/candidate-h.pt --names v5 H --cache $W/frames
