@@ -14,8 +14,11 @@ difference B - A is taken on each. It prints each AP, its 95 % interval, and the
 and share of resamples with B > A for the difference. Why: the composites hold 177 robots
 a draw, and one draw's AP moves by a few hundredths from the next (docs/model-card.md,
 "How far one held-out draw decides"); a rule judged on one draw needs the interval beside
-it. ``--cache`` keeps each detector's per-frame results (one pickle per checkpoint and set,
-keyed by its path and size), so that a second comparison does not run a detector again.
+it. Frames are resampled one by one, but the frames of one synthetic sequence (10 a room)
+and the placements on one real frame are not independent, so the intervals are, if
+anything, too narrow: a difference that this calls unresolved is unresolved. ``--cache``
+keeps each detector's per-frame results (one pickle per checkpoint and set, keyed by its
+path and size), so that a second comparison does not run a detector again.
 """
 
 from __future__ import annotations
