@@ -11,12 +11,15 @@ its own, and all of them pooled into one ranking (the issue's set is the randomi
 the composites pooled). A resample draws each set's frames with replacement, as many as it
 has (stratified, so the pool keeps its mixture), the same frames for both detectors; the
 difference B - A is taken on each. It prints each AP, its 95 % interval, and the interval
-and share of resamples with B > A for the difference. Why: the composites hold 177 robots
+and share of resamples with B > A for the difference. With ``--by frame`` the unit resampled
+is a frame; by default (``--by scene``) it is what the frames share: a synthetic sequence
+(one room, one arm motion, 10 frames) or a real background frame (its composites'
+placements), drawn whole. Why: the composites hold 177 robots
 a draw, and one draw's AP moves by a few hundredths from the next (docs/model-card.md,
 "How far one held-out draw decides"); a rule judged on one draw needs the interval beside
-it. Frames are resampled one by one, but the frames of one synthetic sequence (10 a room)
-and the placements on one real frame are not independent, so the intervals are, if
-anything, too narrow: a difference that this calls unresolved is unresolved. ``--cache``
+it. Frames of one sequence, and placements on one real frame, are not independent: resampled
+one by one they give intervals that are too narrow (about 1.3 to 2 times, measured on the
+model card's comparisons). ``--cache``
 keeps each detector's per-frame results (one pickle per checkpoint and set, keyed by its
 path and size), so that a second comparison does not run a detector again.
 """
@@ -31,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robocal.model.dataset import write_atomic
+from robocal.model.dataset import Dataset, write_atomic
 from robocal.model.detector import Detector
 from robocal.model.evaluate import FrameResult, average_precision, match_frame, scored_frames
 
@@ -49,6 +52,23 @@ def frame_results(checkpoint: Path, roots: list[str], cache: Path | None) -> lis
         path.parent.mkdir(parents=True, exist_ok=True)
         write_atomic(path, pickle.dumps(results))
     return results
+
+
+def scene_keys(roots: list[str]) -> list[str]:
+    """Each usable frame's scene, in frame_results' order: for a composite its real frame
+    (file and index, from its label), else its sequence; what --by scene resamples whole."""
+    keys = []
+    for root in roots:
+        ds = Dataset(root)
+        for fid in ds.ids:
+            label = ds.label(fid)
+            if label is None or not label.usable:
+                continue
+            if "real_file" in label.extra and "frame_index" in label.extra:
+                keys.append(f"{label.extra['real_file']}:{label.extra['frame_index']}")
+            else:
+                keys.append(f"{root}:{ds.frame(fid).sequence}")
+    return keys
 
 
 def matched(results: list[FrameResult], iou: float = 0.5
@@ -74,27 +94,43 @@ def ap_of(parts: tuple[list[np.ndarray], list[np.ndarray], np.ndarray], idx: np.
 
 
 def compare(a: list[list[FrameResult]], b: list[list[FrameResult]], resamples: int,
-            seed: int = 0) -> dict[str, dict[str, float]]:
-    """a, b: per set, each detector's frame results on the same frames. Returns, per set and
-    for the pool ("pooled"), both APs, their 95 % intervals and the difference's."""
+            seed: int = 0, keys: list[list[str]] | None = None
+            ) -> dict[str, dict[str, float]]:
+    """a, b: per set, each detector's frame results on the same frames; keys: per set, each
+    frame's scene (scene_keys), resampled whole (None: each frame its own). Returns, per set
+    and for the pool ("pooled"), both APs, their 95 % intervals and the difference's."""
     if [len(x) for x in a] != [len(x) for x in b]:
         raise ValueError("the two detectors were not run on the same frames")
+    if keys is not None and [len(k) for k in keys] != [len(x) for x in a]:
+        raise ValueError("one scene key per frame of each set")
     rng = np.random.default_rng(seed)
     offsets = np.cumsum([0] + [len(x) for x in a])
     pa, pb = matched([r for x in a for r in x]), matched([r for x in b for r in x])
-    groups = {f"set {k}": [np.arange(offsets[k], offsets[k + 1])] for k in range(len(a))}
+    # Each set's units: arrays of frame indices (into the pooled lists) drawn together.
+    units = []
+    for k in range(len(a)):
+        frames = np.arange(offsets[k], offsets[k + 1])
+        if keys is None:
+            units.append([frames[i:i + 1] for i in range(len(frames))])
+        else:
+            by: dict[str, list[int]] = {}
+            for i, key in zip(frames, keys[k], strict=True):
+                by.setdefault(key, []).append(int(i))
+            units.append([np.array(v) for v in by.values()])
+    groups = {f"set {k}": [units[k]] for k in range(len(a))}
     if len(a) > 1:
-        groups["pooled"] = [np.arange(offsets[k], offsets[k + 1]) for k in range(len(a))]
+        groups["pooled"] = units
     out = {}
     for name, strata in groups.items():
-        full = np.concatenate(strata)
+        full = np.concatenate([u for s in strata for u in s])
         draws = np.empty((resamples, 2))
         for j in range(resamples):
-            idx = np.concatenate([rng.choice(s, len(s)) for s in strata])
+            idx = np.concatenate([s[i] for s in strata for i in rng.integers(len(s), size=len(s))])
             draws[j] = ap_of(pa, idx), ap_of(pb, idx)
         d = draws[:, 1] - draws[:, 0]
         lo, hi = np.percentile(draws, [2.5, 97.5], axis=0)
-        out[name] = {"frames": int(len(full)), "ap_a": ap_of(pa, full), "ap_b": ap_of(pb, full),
+        out[name] = {"frames": int(len(full)), "units": sum(len(s) for s in strata),
+                     "ap_a": ap_of(pa, full), "ap_b": ap_of(pb, full),
                      "ap_a_lo": float(lo[0]), "ap_a_hi": float(hi[0]),
                      "ap_b_lo": float(lo[1]), "ap_b_hi": float(hi[1]),
                      "diff": ap_of(pb, full) - ap_of(pa, full),
@@ -113,6 +149,8 @@ def main() -> None:
     ap.add_argument("--cache", type=Path)
     ap.add_argument("--resamples", type=int, default=2000)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--by", choices=("scene", "frame"), default="scene",
+                    help="the unit resampled (default: a sequence or a real background frame)")
     args = ap.parse_args()
     if len(args.checkpoint) != 2:
         ap.error("two --checkpoint: A (the one to beat), then B")
@@ -123,17 +161,19 @@ def main() -> None:
     names = args.names or [c.stem for c in args.checkpoint]
     runs = [[frame_results(c, sets[n], args.cache) for n in args.set_names]
             for c in args.checkpoint]
-    out = compare(runs[0], runs[1], args.resamples)
+    keys = [scene_keys(sets[n]) for n in args.set_names] if args.by == "scene" else None
+    out = compare(runs[0], runs[1], args.resamples, keys=keys)
     labels = {f"set {k}": n for k, n in enumerate(args.set_names)} | {"pooled": "pooled"}
     for k, v in out.items():
-        print(f"{labels[k]} ({v['frames']} frames): {names[0]} {v['ap_a']:.3f} "
+        print(f"{labels[k]} ({v['frames']} frames, {v['units']} {args.by}s): "
+              f"{names[0]} {v['ap_a']:.3f} "
               f"[{v['ap_a_lo']:.3f}, {v['ap_a_hi']:.3f}], {names[1]} {v['ap_b']:.3f} "
               f"[{v['ap_b_lo']:.3f}, {v['ap_b_hi']:.3f}]; {names[1]} - {names[0]} "
               f"{v['diff']:+.3f} [{v['diff_lo']:+.3f}, {v['diff_hi']:+.3f}], better in "
               f"{100 * v['p_b_better']:.0f} % of {args.resamples} resamples")
     if args.json:
         doc = {"sets": args.set_names, "checkpoints": [str(c) for c in args.checkpoint],
-               "names": names, "resamples": args.resamples,
+               "names": names, "resamples": args.resamples, "by": args.by,
                "results": {labels[k]: v for k, v in out.items()}}
         write_atomic(args.json, json.dumps(doc, indent=1).encode())
 

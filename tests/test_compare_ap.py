@@ -56,3 +56,28 @@ def test_a_detector_that_finds_more_is_better_in_every_resample_and_order_matter
         assert "same frames" in str(e)
     else:
         raise AssertionError("frames of different sets were compared")
+
+
+def test_scenes_are_drawn_whole() -> None:
+    """One scene holding every frame: each resample is the whole set, so the interval is
+    the point; two scenes: a resample holds whole scenes only (its AP is one of the few
+    that whole scenes give)."""
+    rng = np.random.default_rng(2)
+    a = _frames(rng, 30, 0.6)
+    b = _frames(rng, 30, 0.4)
+    one = compare_ap.compare([a], [b], resamples=50, keys=[["s"] * 30])["set 0"]
+    assert one["units"] == 1
+    assert one["ap_a_lo"] == one["ap_a"] == one["ap_a_hi"]
+    assert one["diff_lo"] == one["diff"] == one["diff_hi"]
+    halves = [["x"] * 15 + ["y"] * 15]
+    two = compare_ap.compare([a], [b], resamples=200, keys=halves)["set 0"]
+    x, y = np.arange(15), np.arange(15, 30)
+    parts = compare_ap.matched(a)
+    possible = {compare_ap.ap_of(parts, i) for i in (np.r_[x, x], np.r_[y, y], np.r_[x, y])}
+    assert two["units"] == 2 and {two["ap_a_lo"], two["ap_a_hi"]} <= possible
+    try:
+        compare_ap.compare([a], [b], resamples=5, keys=[["s"] * 29])
+    except ValueError as e:
+        assert "one scene key per frame" in str(e)
+    else:
+        raise AssertionError("keys of another length were taken")

@@ -74,7 +74,7 @@ python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-two-draws.json \
   --checkpoint $V5 --checkpoint $W/candidate-h.pt --names v5 H --cache $W/frames \
   --json $W/compare-both-draws.json
 # A third draw of the held-out composites, 10 placements per frame (590 robots), made after
-# the two above had been read: H - v5 -0.036 [-0.067, -0.005].
+# the two above had been read: H - v5 -0.036 [-0.062, -0.010] (by scene).
 robocal composite --out $W/comp10 --split heldout --kind composites --per-frame 10 --seed 9905
 python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-fresh.json \
   --set "composited real backgrounds, 10 placements per held-out frame (seed 9905)" \
