@@ -1,27 +1,28 @@
-"""Two detectors on the same held-out frames: AP@0.5 with a paired bootstrap over frames.
+"""Two detectors on the same held-out frames: AP@0.5 with a paired bootstrap over scenes.
 
     python benchmarks/compare_ap.py --sets docs/eval/heldout-sets.json \
         --set "randomised held-out: synth-3, 4 lenses (seeds 9701-9704)" \
         --set "composited real backgrounds (held-out frames, seed 9705)" \
         --checkpoint model/weights/husky_iiwa-v5.pt --checkpoint CANDIDATE.pt \
-        [--names v5 H] [--cache DIR] [--resamples 2000] [--json OUT]
+        [--names v5 H] [--cache DIR] [--resamples 2000] [--by scene|frame] [--json OUT]
 
 Each ``--set`` (a list of datasets in ``sets.json``, as eval_heldout reads it) is scored on
 its own, and all of them pooled into one ranking (the issue's set is the randomised sets and
-the composites pooled). A resample draws each set's frames with replacement, as many as it
-has (stratified, so the pool keeps its mixture), the same frames for both detectors; the
+the composites pooled). A resample draws each set's units with replacement, as many as it
+has (stratified, so the pool keeps its mixture), the same units for both detectors, and the
 difference B - A is taken on each. It prints each AP, its 95 % interval, and the interval
-and share of resamples with B > A for the difference. With ``--by frame`` the unit resampled
-is a frame; by default (``--by scene``) it is what the frames share: a synthetic sequence
-(one room, one arm motion, 10 frames) or a real background frame (its composites'
-placements), drawn whole. Why: the composites hold 177 robots
-a draw, and one draw's AP moves by a few hundredths from the next (docs/model-card.md,
-"How far one held-out draw decides"); a rule judged on one draw needs the interval beside
-it. Frames of one sequence, and placements on one real frame, are not independent: resampled
-one by one they give intervals that are too narrow (about 1.3 to 2 times, measured on the
-model card's comparisons). ``--cache``
-keeps each detector's per-frame results (one pickle per checkpoint and set, keyed by its
-path and size), so that a second comparison does not run a detector again.
+and share of resamples with B > A for the difference.
+
+The unit (``--by scene``, the default) is what frames share: a synthetic sequence (one
+room, one arm motion, 10 frames) or a real background frame with its composites'
+placements, drawn whole, since such frames are not independent. ``--by frame`` resamples
+frame by frame: on the model card's comparisons its intervals are up to 1.7 times narrower
+for an AP and up to 1.4 times for a difference. Why any of this: the composites hold 177
+robots a draw, and one draw's AP moves by a few hundredths from the next
+(docs/model-card.md, "How far one held-out draw decides"); a rule judged on one draw needs
+the interval beside it. ``--cache`` keeps each detector's per-frame results (one pickle per
+checkpoint and set, keyed by its path and size), so that a second comparison does not run
+a detector again.
 """
 
 from __future__ import annotations

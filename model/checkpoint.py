@@ -141,6 +141,10 @@ _OWN_HEAD_FIELDS = ("roi_groups", "roi_proposals", "roi_score", "roi_turns", "ro
                     "roi_points")
 
 
+# Meta a second stage brings with it: what --heads-from copies and --no-heads drops.
+_HEAD_META_KEYS = ("roi", "roi_saved_at", "roi2")
+
+
 def _first_stage(state: dict[str, Any]) -> dict[str, Any]:
     """A state_dict's first-stage tensors: all but the heads' (roi., roi2.)."""
     return {k: v for k, v in state.items() if not k.startswith(("roi.", "roi2."))}
@@ -176,8 +180,10 @@ def _stack_head(ckpt: dict[str, Any], path: str | Path, then: str | Path) -> Non
         raise UsageError(f"{then} cannot follow {path}: {why}")
     ckpt["model"] = {**ckpt["model"], **{"roi2." + k[4:]: v for k, v in other["model"].items()
                                          if k.startswith("roi.")}}
+    # The second head's points written out, not left to follow roi_points: an export that
+    # later sets the first head's leaves the second drawing what it was trained on.
     ckpt["config"] = {**ckpt["config"], "roi2": True, "roi2_groups": b.roi_groups,
-                      "roi2_points": 0 if b.roi_points == a.roi_points else b.roi_points}
+                      "roi2_points": b.roi_points}
     meta_b = other.get("meta", {})
     ckpt["meta"] = {**ckpt.get("meta", {}), "roi2": {
         **meta_b.get("roi", {}), "roi_saved_at": meta_b.get("roi_saved_at"), "from": str(then)}}
@@ -222,7 +228,7 @@ def _graft_heads(ckpt: dict[str, Any], path: str | Path, heads_from: str | Path)
     ckpt["config"] = db
     meta_b = other.get("meta", {})
     ckpt["meta"] = {**ckpt.get("meta", {}), "heads_from": str(heads_from),
-                    **{k: meta_b[k] for k in ("roi", "roi_saved_at", "roi2") if k in meta_b}}
+                    **{k: meta_b[k] for k in _HEAD_META_KEYS if k in meta_b}}
 
 
 def export_weights(checkpoint: str | Path, out: str | Path,
@@ -249,7 +255,7 @@ def export_weights(checkpoint: str | Path, out: str | Path,
         ckpt["model"] = _first_stage(ckpt["model"])
         ckpt["config"] = {**ckpt["config"], "roi": False, "roi2": False}
         ckpt["meta"] = {k: v for k, v in ckpt.get("meta", {}).items()
-                        if k not in ("roi", "roi_saved_at", "roi2", "heads_from")}
+                        if k not in (*_HEAD_META_KEYS, "heads_from")}
     if then is not None:
         _stack_head(ckpt, checkpoint, then)
     if heads_from is not None:
