@@ -187,9 +187,15 @@ class RoiTrainConfig:
     w_heading: float = 2.0
     seed: int = 0
     threads: int | None = None
-    # The head's shape for a new head (VoteNetConfig.roi_groups; ignored when the checkpoint
-    # already has one, whose shape it keeps)
+    # The head's shape for a new head (VoteNetConfig.roi_groups, roi_heading_bins; ignored
+    # when the checkpoint already has one, whose shape it keeps)
     roi_groups: int = 0
+    roi_heading_bins: int = 0
+    # Points a new head draws per crop (0: all the crops hold). Fewer: each crop's first
+    # ``points`` slots, which are what roi_crop would have drawn with K = points (the crop's
+    # points are in a random order, and a crop with fewer inside repeats them in the same
+    # order), so one set of dense crops trains heads of any smaller K.
+    points: int = 0
 
 
 def load_crops(files: Sequence[str | Path]) -> dict[str, np.ndarray]:
@@ -240,15 +246,23 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
     if cfg.roi2:
         raise ValueError(f"{checkpoint} is a cascade of two heads: train each head on its own "
                          "and stack them with `robocal export A --then B`")
-    if cfg.roi and cfg.roi_groups != rcfg.roi_groups:
-        log(f"{checkpoint} has a head with roi_groups {cfg.roi_groups}: training goes on with "
-            f"it (roi_groups {rcfg.roi_groups} ignored)")
-    points = int(data["feats"].shape[-1])  # the crops' K: a new head runs with as many
+    if cfg.roi and (cfg.roi_groups, cfg.roi_heading_bins) != (rcfg.roi_groups,
+                                                              rcfg.roi_heading_bins):
+        log(f"{checkpoint} has a head with roi_groups {cfg.roi_groups}, roi_heading_bins "
+            f"{cfg.roi_heading_bins}: training goes on with it (roi_groups "
+            f"{rcfg.roi_groups}, roi_heading_bins {rcfg.roi_heading_bins} ignored)")
+    held = int(data["feats"].shape[-1])  # the crops' K
+    if rcfg.points > held:
+        raise ValueError(f"points {rcfg.points}: the crops hold {held} each")
+    points = rcfg.points or held  # a new head runs with as many
     if cfg.roi and cfg.roi_points != points:
-        raise ValueError(f"{checkpoint}'s head crops {cfg.roi_points} points, the crops hold "
-                         f"{points}: train a new head on a first stage alone")
+        given = f"points {points}" if rcfg.points else f"the crops hold {held}"
+        raise ValueError(f"{checkpoint}'s head crops {cfg.roi_points} points, {given}: train "
+                         "a new head on a first stage alone")
+    if points < held:
+        data["feats"] = np.ascontiguousarray(data["feats"][..., :points])
     cfg = cfg if cfg.roi else replace(cfg, roi=True, roi_groups=rcfg.roi_groups,
-                                      roi_points=points)
+                                      roi_points=points, roi_heading_bins=rcfg.roi_heading_bins)
     # Point dropout keeps the first keep_min * K slots of a crop and repeats them; centres
     # beyond those would be repeats in training and not at inference.
     if cfg.roi_groups > rcfg.keep_min * cfg.roi_points:
@@ -282,7 +296,7 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
             feats = _dropout(feats, g, rcfg.keep_min)
         out = head(feats, t["count"][idx])
         lt = roi_loss(out, t["boxes"][idx], t["gt"][idx], t["label"][idx].long(),
-                      rcfg.w_center, rcfg.w_heading)
+                      rcfg.w_center, rcfg.w_heading, head.heading_bins)
         return out, {**lt.terms, "_total": lt.total}
 
     def validate() -> dict[str, float]:

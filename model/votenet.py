@@ -117,6 +117,14 @@ class VoteNetConfig:
     # cascade may stack a head trained on 512 behind one trained on 2048; each draws what it
     # was trained on.
     roi2_points: int = 0
+    # The heads' heading correction d: 0, the vector (cos d, sin d) regressed (versions 3 to
+    # 5); H >= 2, H bins of d (a class each) and a residual in the chosen one, as the first
+    # stage's "bins". A crop that leaves front and back or the axis uncertain has a posterior
+    # with two or four modes: a regressed vector lands between them (on the composites, a
+    # median 60 degrees off where the first head failed) and, being short, barely moves the
+    # proposal, while a class picks one mode. roi2_heading_bins: the second head's.
+    roi_heading_bins: int = 0
+    roi2_heading_bins: int = 0
     # "product": the second stage's probability times the first stage's score; "roi": the
     # second stage's alone. Measured on the validation set (seed 12000, 200 frames): AP@0.5
     # 0.940 against 0.939, robot-free frames fired on 0 of 33 against 5 (docs/model-card.md).
@@ -149,6 +157,9 @@ class VoteNetConfig:
         if self.roi2_groups < 0 or self.roi2_points < 0:
             raise ValueError(f"roi2_groups and roi2_points must be >= 0, got "
                              f"{self.roi2_groups}, {self.roi2_points}")
+        if any(h == 1 or h < 0 for h in (self.roi_heading_bins, self.roi2_heading_bins)):
+            raise ValueError(f"roi_heading_bins and roi2_heading_bins must be 0 (direct) or "
+                             f">= 2, got {self.roi_heading_bins}, {self.roi2_heading_bins}")
         if self.roi_score not in ("roi", "product"):
             raise ValueError(f"roi_score must be 'roi' or 'product', got {self.roi_score!r}")
 
@@ -419,14 +430,17 @@ def roi_crop(xyz: torch.Tensor, floor: torch.Tensor, boxes: torch.Tensor, cfg: V
 class RoiHead(nn.Module):
     """A PointNet on each crop: robot logit, centre offset (box frame, m), heading correction.
 
-    The heading correction is a vector (cos d, sin d) of the angle to add to the proposal's
-    yaw: a proposal facing backwards is corrected by d = pi, so flips are learnable. With
+    The heading correction d is the angle to add to the proposal's yaw: a proposal facing
+    backwards is corrected by d = pi, so flips are learnable. With ``cfg.roi_heading_bins``
+    0 it is the vector (cos d, sin d); with H it is H bin logits and H residuals (each
+    normalised by pi / H), d = bin * 2 pi / H + residual (``roi_correction``). With
     ``cfg.roi_groups`` the PointNet runs on local features of group centres (``group``).
     """
 
     def __init__(self, cfg: VoteNetConfig) -> None:
         super().__init__()
         self.groups, self.group_k = cfg.roi_groups, cfg.roi_group_k
+        self.heading_bins = cfg.roi_heading_bins
         c_in = ROI_IN
         if self.groups:
             # over S*k points as one axis (Conv1d): the same MLP, faster here than Conv2d
@@ -439,7 +453,8 @@ class RoiHead(nn.Module):
         for c_in, c_out in zip(fc[:-1], fc[1:], strict=True):
             layers += [nn.Linear(c_in, c_out, bias=False), nn.BatchNorm1d(c_out),
                        nn.ReLU(inplace=True)]
-        self.fc = nn.Sequential(*layers, nn.Linear(fc[-1], 1 + 3 + 2))
+        heading = 2 * self.heading_bins if self.heading_bins else 2
+        self.fc = nn.Sequential(*layers, nn.Linear(fc[-1], 1 + 3 + heading))
 
     def group(self, feats: torch.Tensor) -> torch.Tensor:
         """(R,ROI_IN,K) crops -> (R,ROI_IN+C,S): the first S = roi_groups points as centres
@@ -460,17 +475,31 @@ class RoiHead(nn.Module):
         return torch.cat([centres, local], dim=1)
 
     def forward(self, feats: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
-        """(R,ROI_IN,K), (R,) -> (R,6): logit, centre offset (3), (cos d, sin d)."""
+        """(R,ROI_IN,K), (R,) -> (R,4+2) logit, centre offset (3), (cos d, sin d); with H
+        heading bins (R,4+2H): logit, offset, H bin logits, H normalised residuals."""
         f = self.mlp(self.group(feats) if self.groups else feats)  # (R,C,K or S)
         g = torch.cat([f.max(-1).values, f.mean(-1),
                        torch.log1p(count.float())[:, None] / 10.0], dim=1)
         return self.fc(g)
 
 
-def roi_apply(boxes: torch.Tensor, roi_out: torch.Tensor) -> torch.Tensor:
-    """(R,7) proposals, (R,6) RoiHead outputs -> (R,7) refined boxes (size kept)."""
+def roi_correction(roi_out: torch.Tensor, heading_bins: int = 0) -> torch.Tensor:
+    """(R,4+2) or (R,4+2H) RoiHead outputs -> (R,) the heading correction d, radians: the
+    regressed vector's angle, or the most probable bin's centre plus its residual."""
+    if not heading_bins:
+        return torch.atan2(roi_out[:, 5], roi_out[:, 4])
+    H = heading_bins
+    cls = roi_out[:, 4:4 + H].argmax(-1)
+    res = roi_out[:, 4 + H:4 + 2 * H].gather(-1, cls[:, None])[:, 0]
+    return bin_to_angle(cls, res * (math.pi / H), H)
+
+
+def roi_apply(boxes: torch.Tensor, roi_out: torch.Tensor, heading_bins: int = 0
+              ) -> torch.Tensor:
+    """(R,7) proposals, (R,4+2) or (R,4+2H) RoiHead outputs -> (R,7) refined boxes (size
+    kept)."""
     center = boxes[:, :3] + rotate_yaw(roi_out[:, 1:4], boxes[:, 6])
-    yaw = boxes[:, 6] + torch.atan2(roi_out[:, 5], roi_out[:, 4])
+    yaw = boxes[:, 6] + roi_correction(roi_out, heading_bins)
     return torch.cat([center, boxes[:, 3:6], wrap_yaw(yaw)[:, None]], dim=-1)
 
 
@@ -531,7 +560,8 @@ class VoteNet(nn.Module):
         self.voting = Voting(cfg.seed_dim)
         self.proposals = Proposals(cfg)
         self.roi = RoiHead(cfg) if cfg.roi else None
-        self.roi2 = RoiHead(replace(cfg, roi_groups=cfg.roi2_groups)) if cfg.roi2 else None
+        self.roi2 = RoiHead(replace(cfg, roi_groups=cfg.roi2_groups,
+                                    roi_heading_bins=cfg.roi2_heading_bins)) if cfg.roi2 else None
         self.register_buffer("anchor", torch.tensor(cfg.anchor_size, dtype=torch.float32))
 
     def forward(self, xyz: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -570,7 +600,7 @@ class VoteNet(nn.Module):
             feats, count = roi_crop(xyz, floor, hyp[None], self.cfg, generator)
             out = self.roi(feats[0], count[0])
             p = torch.sigmoid(out[:, 0]).view(M, T)
-            refined = roi_apply(hyp, out)
+            refined = roi_apply(hyp, out, self.cfg.roi_heading_bins)
             boxes = refined if T == 1 else fuse_turns(refined.view(M, T, 7), p)
         p = p.mean(-1)
         if self.roi2 is not None:
@@ -578,7 +608,7 @@ class VoteNet(nn.Module):
                 else self.cfg
             feats, count = roi_crop(xyz, floor, boxes[None], cfg2, generator)
             out = self.roi2(feats[0], count[0])
-            boxes = roi_apply(boxes, out)
+            boxes = roi_apply(boxes, out, self.cfg.roi2_heading_bins)
             p = p * torch.sigmoid(out[:, 0])
         return boxes, p * scores if self.cfg.roi_score == "product" else p
 
@@ -727,12 +757,14 @@ def votenet_loss(out: dict[str, torch.Tensor], gt_boxes: torch.Tensor, gt_mask: 
 
 
 def roi_loss(roi_out: torch.Tensor, boxes: torch.Tensor, gt: torch.Tensor,
-             label: torch.Tensor, w_center: float = 10.0, w_heading: float = 2.0
-             ) -> LossTerms:
+             label: torch.Tensor, w_center: float = 10.0, w_heading: float = 2.0,
+             heading_bins: int = 0) -> LossTerms:
     """BCE on robot-or-not plus, on positives, smooth L1 on the centre offset and heading.
 
-    roi_out (R,6), boxes (R,7) proposals, gt (R,7) the true box each is assigned (anything
-    for negatives), label (R,) 1 robot, 0 not, -1 ignored (neither near nor far).
+    roi_out (R,4+2) or (R,4+2H), boxes (R,7) proposals, gt (R,7) the true box each is
+    assigned (anything for negatives), label (R,) 1 robot, 0 not, -1 ignored (neither near
+    nor far). With H heading bins the heading term is cross-entropy on the correction's bin
+    plus smooth L1 on its normalised residual in the true bin (the first stage's bins loss).
     """
     eps = 1e-6
     cls_mask = label >= 0
@@ -741,10 +773,19 @@ def roi_loss(roi_out: torch.Tensor, boxes: torch.Tensor, gt: torch.Tensor,
     cls_loss = torch.where(cls_mask, cls, 0.0).sum() / (cls_mask.sum() + eps)
     pos_mask = label == 1
     pos = pos_mask.float()
+    # A non-positive's truth may be anything, NaN included: it regresses onto its own box,
+    # masked out below, so that no NaN reaches the gradients (0 * NaN is NaN in backward).
+    gt = torch.where(pos_mask[:, None], gt, boxes)
     offset, heading = roi_targets(boxes, gt)
     cl = F.smooth_l1_loss(roi_out[:, 1:4], offset, reduction="none", beta=0.05).sum(-1)
-    hl = F.smooth_l1_loss(roi_out[:, 4:6], heading, reduction="none", beta=0.1).sum(-1)
-    # where, not a product with the mask: a negative's gt may be anything, NaN included
+    if heading_bins:
+        H = heading_bins
+        cls, res = angle_to_bin(torch.atan2(heading[:, 1], heading[:, 0]), H)
+        ce = F.cross_entropy(roi_out[:, 4:4 + H], cls, reduction="none")
+        got = roi_out[:, 4 + H:4 + 2 * H].gather(-1, cls[:, None])[:, 0]
+        hl = ce + F.smooth_l1_loss(got, res / (math.pi / H), reduction="none", beta=0.1)
+    else:
+        hl = F.smooth_l1_loss(roi_out[:, 4:6], heading, reduction="none", beta=0.1).sum(-1)
     center_loss = torch.where(pos_mask, cl, 0.0).sum() / (pos.sum() + eps)
     heading_loss = torch.where(pos_mask, hl, 0.0).sum() / (pos.sum() + eps)
     total = cls_loss + w_center * center_loss + w_heading * heading_loss

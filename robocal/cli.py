@@ -602,8 +602,16 @@ def train_roi(
     groups: Annotated[int, typer.Option(
         min=0, help="A new head's local-feature groups per crop (0: a plain PointNet, "
                     "version 3; version 4: 64).")] = 0,
+    heading_bins: Annotated[int, typer.Option(
+        min=0, help="A new head's heading: 0 regresses (cos d, sin d) of the correction d "
+                    "(versions 3 to 5); H >= 2 classifies d into H bins plus a residual.")] = 0,
+    points: Annotated[int, typer.Option(
+        min=0, help="Points a new head draws per crop (0: all the crops hold; fewer: the "
+                    "first of each crop's, as a crop of that many would draw).")] = 0,
 ) -> None:
     """Train the detector's second stage on crops; writes the first stage plus the head."""
+    if heading_bins == 1:
+        raise UsageError("--heading-bins 1: 0 (direct) or at least 2 bins")
     for c in crops_dir:
         if not c.exists():
             raise UsageError(f"crops {c}: no such file or directory")
@@ -616,7 +624,8 @@ def train_roi(
     from robocal.model.roi_train import train_roi as run
 
     rcfg = RoiTrainConfig(time_budget_min=time_budget, lr=lr, batch_size=batch_size,
-                          threads=threads, roi_groups=groups)
+                          threads=threads, roi_groups=groups, roi_heading_bins=heading_bins,
+                          points=points)
     with _refused(ValueError):  # no crops in the files
         best = run(crops_dir, checkpoint or DEFAULT_WEIGHTS, out, rcfg, log=typer.echo)
     typer.echo(f"best: {best}")

@@ -36,6 +36,7 @@ from robocal.model.votenet import (
     RoiHead,
     VoteNet,
     VoteNetConfig,
+    angle_to_bin,
     fuse_turns,
     get_config,
     roi_apply,
@@ -231,6 +232,64 @@ def test_roi_apply_inverts_roi_targets(seed: int) -> None:
         assert torch.all((refined[:, 6] >= -math.pi) & (refined[:, 6] <= math.pi))
 
 
+def _bins_output(boxes: torch.Tensor, gt: torch.Tensor, bins: int, seed: int = 0
+                 ) -> torch.Tensor:
+    """A heading-bins RoiHead output that says exactly gt: the true bin's logit highest,
+    its residual the truth's, every other bin's residual noise."""
+    offset, heading = roi_targets(boxes, gt)
+    cls, res = angle_to_bin(torch.atan2(heading[:, 1], heading[:, 0]), bins)
+    g = torch.Generator().manual_seed(seed)
+    logits = torch.randn(len(boxes), bins, generator=g, dtype=boxes.dtype)
+    logits[torch.arange(len(boxes)), cls] = logits.max(-1).values + 0.5
+    resid = torch.randn(len(boxes), bins, generator=g, dtype=boxes.dtype)
+    resid[torch.arange(len(boxes)), cls] = res / (math.pi / bins)
+    logit = torch.randn(len(boxes), 1, generator=g, dtype=boxes.dtype)
+    return torch.cat([logit, offset, logits, resid], dim=1)
+
+
+@pytest.mark.parametrize("bins", [2, 12])
+def test_roi_apply_with_heading_bins_inverts_roi_targets(bins: int) -> None:
+    """The most probable bin's centre plus its own residual is the correction, whatever the
+    other bins' residuals; a flip (d = pi) included."""
+    boxes, gt = _boxes_and_truths(bins)
+    refined = roi_apply(boxes, _bins_output(boxes, gt, bins), bins)
+    torch.testing.assert_close(refined[:, :3], gt[:, :3])
+    torch.testing.assert_close(refined[:, 3:6], boxes[:, 3:6])
+    assert np.abs(_wrap((refined[:, 6] - gt[:, 6]).numpy())).max() < 1e-6
+    # The direct reading of the same tensor is another thing: the layouts are not mixed up.
+    assert not torch.allclose(roi_apply(boxes, _bins_output(boxes, gt, bins)[:, :6]), refined)
+
+
+def test_roi_loss_with_heading_bins_is_classification_and_residual() -> None:
+    """Near 0 at the truth with confident logits; the wrong bin costs its cross-entropy;
+    negatives' truths (NaN) cost nothing; every layer of a bins head gets gradients."""
+    bins = 12
+    boxes, gt = (t.float() for t in _boxes_and_truths(5, 16))
+    label = torch.tensor([1, 0, -1, 1] * 4)
+    gt[label == 0] = float("nan")  # a negative's truth may be anything
+    out = _bins_output(boxes, torch.where(label[:, None] == 0, boxes, gt), bins)
+    cls, _ = angle_to_bin(torch.atan2(*roi_targets(boxes, gt)[1].flip(-1).unbind(-1)), bins)
+    sure = out.clone()
+    sure[:, 4:4 + bins] *= 0
+    sure[torch.arange(16), 4 + cls.clamp(min=0)] = 30.0
+    lt = roi_loss(sure, boxes, gt, label, heading_bins=bins)
+    assert lt.terms["heading"] < 1e-6 and lt.terms["center"] < 1e-6
+    assert math.isfinite(lt.terms["loss"])
+    wrong = sure.clone()
+    wrong[:, 4:4 + bins] = wrong[:, 4:4 + bins].roll(bins // 2, dims=-1)  # the flipped bin
+    assert roi_loss(wrong, boxes, gt, label, heading_bins=bins).terms["heading"] > 20
+    torch.manual_seed(0)
+    head = RoiHead(replace(SMALL_HEAD, roi_heading_bins=bins)).train()
+    out = head(*_head_inputs(16))
+    assert out.shape == (16, 4 + 2 * bins)
+    lt = roi_loss(out, boxes, gt, label, heading_bins=bins)
+    lt.total.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
+               for p in head.parameters())
+    with pytest.raises(ValueError, match="roi_heading_bins"):
+        get_config("cpu", roi=True, roi_heading_bins=1)
+
+
 def test_roi_targets_are_in_the_proposal_frame() -> None:
     """A true centre 1 m ahead of a proposal is offset (1, 0, 0) whatever the yaw; the same
     yaw is no correction (1, 0), the opposite one (-1, 0)."""
@@ -284,6 +343,7 @@ def test_roi_loss_terms_and_gradients() -> None:
     head = RoiHead(SMALL_HEAD).train()
     boxes, gt = (t.float() for t in _boxes_and_truths(2, 16))
     label = torch.tensor([1, 0, -1, 1] * 4)
+    gt[label != 1] = float("nan")  # a non-positive's truth may be anything: no NaN gradient
     out = head(*_head_inputs(16))
     assert out.shape == (16, 6)
     lt = roi_loss(out, boxes, gt, label)
@@ -346,13 +406,23 @@ def test_second_stage_is_optional_and_old_weights_load_strictly() -> None:
     v3 = read_checkpoint(DEFAULT_WEIGHTS.with_name("husky_iiwa-v3.pt"))["model"]
     for k, v in v3.items():  # version 3 inside: its first stage, and its head as roi2
         assert torch.equal(ckpt["model"][k.replace("roi.", "roi2.", 1)], v), k
-    # The shipped ones (version 5): version 4's two heads on a retrained first stage.
-    model, shipped = load_checkpoint(DEFAULT_WEIGHTS)
-    assert shipped["config"] == ckpt["config"]
+    # Version 5: version 4's two heads on a retrained first stage.
+    model, v5 = load_checkpoint(DEFAULT_WEIGHTS.with_name("husky_iiwa-v5.pt"))
+    assert v5["config"] == ckpt["config"]
     heads = [k for k in ckpt["model"] if k.startswith(("roi.", "roi2."))]
-    assert heads and all(torch.equal(shipped["model"][k], ckpt["model"][k]) for k in heads)
-    assert any(not torch.equal(shipped["model"][k], v) for k, v in ckpt["model"].items()
+    assert heads and all(torch.equal(v5["model"][k], ckpt["model"][k]) for k in heads)
+    assert any(not torch.equal(v5["model"][k], v) for k, v in ckpt["model"].items()
                if k not in heads)
+    # The shipped ones (version 6): version 5's first stage, a new first head that
+    # classifies its heading correction into 12 bins, and version 3's head second.
+    model, shipped = load_checkpoint(DEFAULT_WEIGHTS)
+    assert (model.cfg.roi_heading_bins, model.cfg.roi2_heading_bins) == (12, 0)
+    assert model.cfg.roi_groups == 64 and model.roi.fc[-1].out_features == 4 + 2 * 12
+    first = [k for k in v5["model"] if not k.startswith(("roi.", "roi2."))]
+    assert all(torch.equal(shipped["model"][k], v5["model"][k]) for k in first)
+    for k, v in v3.items():
+        if k.startswith("roi."):
+            assert torch.equal(shipped["model"][k.replace("roi.", "roi2.", 1)], v), k
 
 
 def test_config_round_trips_the_roi_fields() -> None:
@@ -820,6 +890,68 @@ def test_denser_crops_train_a_head_that_runs_on_as_many_points(
     assert isinstance(det.detect(Dataset(roi_run.data).sample(0).points), list)
 
 
+def test_a_crops_first_slots_are_the_crop_of_fewer_points() -> None:
+    """What RoiTrainConfig.points relies on: with the same draw, the first K' slots of a
+    K-point crop are the K'-point crop (fewer inside than K': repeated alike), and the count
+    is every point inside either way."""
+    rng = np.random.default_rng(4)
+    xyz = torch.tensor(rng.uniform(-3, 3, (1, 20000, 3)), dtype=torch.float32)
+    boxes = torch.tensor([[[0.0, 0.0, 0.0, 1.3, 0.7, 1.2, 0.4], [2.8, 2.8, 2.8, 1.3, 0.7, 1.2,
+                                                                 -1.0]]])
+    floor = torch.tensor([-3.0])
+    cfg = get_config("cpu", roi=True, roi_points=512)
+    big, n_big = roi_crop(xyz, floor, boxes, cfg, torch.Generator().manual_seed(7))
+    small, n_small = roi_crop(xyz, floor, boxes, replace(cfg, roi_points=128),
+                              torch.Generator().manual_seed(7))
+    assert n_big.tolist() == n_small.tolist() and n_big[0, 0] > 128 and n_big[0, 1] < 128
+    torch.testing.assert_close(big[..., :128], small, rtol=0, atol=0)
+
+
+def test_a_head_with_heading_bins_trains_on_fewer_points_and_stacks_either_way(
+    roi_run: RoiRun, tmp_path: Path
+) -> None:
+    """train-roi --heading-bins H --points K': a new head with H bins drawing K' of the
+    crops' points; stacked before or after a direct head, each keeps its own heading and
+    the cascade is the two heads run by hand."""
+    from tests.test_cli import robocal
+
+    held = Detector.load(roi_run.first, device="cpu").cfg.roi_points
+    fewer = held // 2
+    res = robocal("train-roi", *map(str, roi_run.crops), "--checkpoint", str(roi_run.first),
+                  "--out", str(tmp_path / "bins"), "--heading-bins", "6", "--points",
+                  str(fewer), "--groups", "4", "--time-budget", "0.05", "--threads", "1")
+    assert res.returncode == 0, res.stderr
+    best = tmp_path / "bins" / "best.pt"
+    model, _ = load_checkpoint(best)
+    assert (model.cfg.roi_heading_bins, model.cfg.roi_points) == (6, fewer)
+    assert model.roi.fc[-1].out_features == 4 + 12
+    with pytest.raises(ValueError, match=f"points {held + 1}: the crops hold {held}"):
+        train_roi(roi_run.crops, roi_run.first, tmp_path / "x",
+                  RoiTrainConfig(time_budget_min=0.05, points=held + 1), log=lambda _: None)
+    res = robocal("train-roi", *map(str, roi_run.crops), "--out", str(tmp_path / "y"),
+                  "--heading-bins", "1")
+    assert res.returncode == 2 and "--heading-bins 1" in res.stderr
+    cloud = Dataset(roi_run.data).sample(0).points
+    for first, then, bins in ((best, roi_run.best, (6, 0)), (roi_run.best, best, (0, 6))):
+        det = Detector.load(export_weights(first, tmp_path / "c.pt", then=then), device="cpu")
+        assert (det.cfg.roi_heading_bins, det.cfg.roi2_heading_bins) == bins
+        ((dets, floor),) = det.first_stage([cloud])
+        boxes = torch.tensor(np.stack([d.box for d in dets[: det.cfg.roi_proposals]]),
+                             dtype=torch.float32)
+        xyz, fl = torch.from_numpy(cloud)[None], torch.tensor([floor])
+        g = torch.Generator().manual_seed(det.cfg.infer_seed)
+        feats, count = roi_crop(xyz, fl, boxes[None], det.cfg, g)
+        with torch.no_grad():
+            b1 = roi_apply(boxes, det.model.roi(feats[0], count[0]), bins[0])
+            cfg2 = replace(det.cfg, roi_points=det.cfg.roi2_points)
+            feats2, count2 = roi_crop(xyz, fl, b1[None], cfg2, g)
+            b2 = roi_apply(b1, det.model.roi2(feats2[0], count2[0]), bins[1])
+            got, _ = det.model.refine(xyz, fl, boxes, torch.ones(len(boxes)),
+                                      torch.Generator().manual_seed(det.cfg.infer_seed))
+        torch.testing.assert_close(got, b2)
+        assert isinstance(det.detect(cloud), list)
+
+
 def test_export_then_stacks_a_head_on_the_same_first_stage(
     roi_run: RoiRun, tmp_path: Path
 ) -> None:
@@ -925,8 +1057,8 @@ def test_export_heads_from_grafts_version_4s_heads_onto_a_first_stage(tmp_path: 
 def test_export_no_heads_gives_the_first_stage_that_the_heads_graft_back_onto(
     tmp_path: Path,
 ) -> None:
-    """--no-heads strips version 5 to its first stage (its heads' tensors gone, roi off,
-    every first-stage tensor kept); grafting version 5's heads back gives version 5."""
+    """--no-heads strips the shipped weights to their first stage (the heads' tensors gone,
+    roi off, every first-stage tensor kept); grafting their heads back gives them again."""
     from tests.test_cli import assert_usage_error, robocal
 
     first = tmp_path / "first.pt"

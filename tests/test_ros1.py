@@ -354,3 +354,32 @@ def test_no_master_is_a_usage_error():
     with pytest.raises(ros1.RosUnavailable, match="no ROS master"):
         ros1.wait_for_master("http://127.0.0.1:9", wait_s=0.3)
     assert time.monotonic() - t < 3
+
+
+def test_close_delivers_its_stale_status_even_right_after_a_publish(roscore: RosCore):
+    """close() publishes STALE and unregisters at once. rospy's queued publisher writes from
+    a thread per subscriber and would drop what it has not written once its connection is
+    closed; a subscriber must still get STALE as each link's last word, right after a burst
+    of statuses (the race an earlier session feared; not seen here in 8 links of 30)."""
+    import rospy
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    topic = "/diagnostics_close_test"
+    sub, diags = _listen(DiagnosticArray, topic)
+    try:
+        for k in range(8):
+            world = f"hololens_world_{k}"
+            lk = Ros1Link(diagnostics_topic=topic, world_frame=world, republish_hz=0.0)
+            assert wait_for(lambda lk=lk: lk._diag.get_num_connections() > 0, 15)
+            for _ in range(30):  # a burst: the queue holds some when close() comes
+                lk.publish_calibration(np.eye(4), "locked", 0.004, 0.1)
+            lk.close()
+
+            def last(world: str = world) -> DiagnosticStatus | None:
+                ours = [s for m in list(diags) for s in m.status if s.hardware_id == world]
+                return ours[-1] if ours else None
+            assert wait_for(lambda: last() is not None and last().level
+                            == DiagnosticStatus.STALE, 5), (k, last())
+    finally:
+        sub.unregister()
+    assert not rospy.is_shutdown()

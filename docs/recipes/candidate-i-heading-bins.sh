@@ -1,0 +1,51 @@
+#!/bin/bash
+# Candidate I (issue #12, eleventh session; docs/model-card.md, "Tried: the heads' heading
+# as classes"): version 5's first stage, frozen, under a new first head whose heading
+# correction is classified into 12 bins plus a residual (versions 3 to 5 regress the vector
+# (cos d, sin d)), then version 3's head second, as in version 5. Control I0: the same head
+# with the regressed heading, the same crops and time; it tells what the bins did.
+#
+#     bash docs/recipes/candidate-i-heading-bins.sh WORK_DIR
+#
+# It reuses candidate H's crops (docs/recipes/candidate-h-dense-heads.sh: 39,460 crops of
+# 2,048 points of version 5's proposals and jittered true boxes, seeds 17000-17101) and
+# trains on the first 512 of each crop's points (`--points 512`: what a 512-point crop
+# would have drawn). On this project's machine (2 vCPU, no GPU): the two heads 45 minutes
+# side by side on one thread each; judging about 40 minutes.
+set -euo pipefail
+export GLIBC_TUNABLES=glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=17179869184
+W=${1:?WORK_DIR}
+C=$W/crops-h V5=model/weights/husky_iiwa.pt
+[ -d "$C" ] || bash docs/recipes/candidate-h-dense-heads.sh "$W"   # its crops (and H)
+[ -f $W/v5-first-stage.pt ] || robocal export $V5 $W/v5-first-stage.pt --no-heads
+[ -f $W/v3-head-on-v5.pt ] || robocal export $W/v5-first-stage.pt $W/v3-head-on-v5.pt \
+  --heads-from model/weights/husky_iiwa-v3.pt
+
+robocal train-roi $C --checkpoint $W/v5-first-stage.pt --out $W/run_bins --groups 64 \
+  --heading-bins 12 --points 512 --time-budget 45 --threads 1 &
+robocal train-roi $C --checkpoint $W/v5-first-stage.pt --out $W/run_direct --groups 64 \
+  --points 512 --time-budget 45 --threads 1
+wait
+robocal export $W/run_bins/best.pt $W/candidate-i.pt --then $W/v3-head-on-v5.pt
+robocal export $W/run_direct/best.pt $W/control-i0.pt --then $W/v3-head-on-v5.pt
+
+# Judged on both held-out draws and the 10-placement composites (paired bootstrap by scene
+# against version 5), then the rest of the rule on the held-out sets.
+for c in candidate-i:I control-i0:I0; do
+  ck=$W/${c%%:*}.pt name=${c##*:}
+  python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-two-draws.json \
+    --set "randomised held-out: synth-3, 4 lenses (seeds 9701-9704)" \
+    --set "composited real backgrounds (held-out frames, seed 9705)" \
+    --set "randomised held-out, fresh draw: synth-3, 4 lenses (seeds 9801-9804)" \
+    --set "composited real backgrounds, fresh draw (held-out frames, seed 9805)" \
+    --checkpoint $V5 --checkpoint $ck --names v5 $name --cache $W/frames \
+    --json $W/cmp-$name-both.json
+  python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-fresh.json \
+    --set "composited real backgrounds, 10 placements per held-out frame (seed 9905)" \
+    --checkpoint $V5 --checkpoint $ck --names v5 $name --cache $W/frames \
+    --json $W/cmp-$name-comp10.json
+done
+python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets.json --checkpoint $W/candidate-i.pt \
+  --names "candidate I" --json $W/candidate-i-heldout.json
+python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets-fresh.json \
+  --checkpoint $W/candidate-i.pt --names "candidate I" --json $W/candidate-i-fresh.json
