@@ -11,7 +11,7 @@
 set -euo pipefail
 export GLIBC_TUNABLES=glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=17179869184
 W=${1:?WORK_DIR}
-D=$W/data R=$W/real C=$W/crops-h V5=model/weights/husky_iiwa.pt
+D=$W/data R=$W/real C=$W/crops-h V5=model/weights/husky_iiwa-v5.pt  # version 5 (shipped as husky_iiwa.pt until version 6)
 L=model/lenses/hl2_longthrow_uv2xy_hl2ss.npy
 mkdir -p "$D" "$R"
 s() { [ -f "$1/meta.json" ] || robocal synth --out "$@" --workers 2; }

@@ -15,7 +15,7 @@
 set -euo pipefail
 export GLIBC_TUNABLES=glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=17179869184
 W=${1:?WORK_DIR}
-C=$W/crops-h V5=model/weights/husky_iiwa.pt
+C=$W/crops-h V5=model/weights/husky_iiwa-v5.pt  # version 5 (shipped as husky_iiwa.pt until version 6)
 [ -d "$C" ] || bash docs/recipes/candidate-h-dense-heads.sh "$W"   # its crops (and H)
 [ -f $W/v5-first-stage.pt ] || robocal export $V5 $W/v5-first-stage.pt --no-heads
 [ -f $W/v3-head-on-v5.pt ] || robocal export $W/v5-first-stage.pt $W/v3-head-on-v5.pt \
@@ -49,3 +49,25 @@ python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets.json --checkpoin
   --names "candidate I" --json $W/candidate-i-heldout.json
 python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets-fresh.json \
   --checkpoint $W/candidate-i.pt --names "candidate I" --json $W/candidate-i-fresh.json
+
+# A third held-out draw, rendered after version 6 was shipped and read by nothing before:
+# the randomised sets (9811-9814) and the composites (3 per frame, 9815; 10 per frame,
+# 9915), paths in docs/eval/heldout-sets-third-draw.json (/tmp/v11/draw3 here). Version 5
+# against version 6 on it: docs/model-card.md, "Version 6".
+L=model/lenses/hl2_longthrow_uv2xy_hl2ss.npy T=$W/draw3
+s() { [ -f "$1/meta.json" ] || robocal synth --out "$@" --workers 2; }
+s $T/r_real --frames 200 --seed 9811 --arm random --lut $L
+s $T/r_jit1 --frames 200 --seed 9812 --arm random --lut $L --lens-jitter-deg 1
+s $T/r_jit2 --frames 200 --seed 9813 --arm random --lens-jitter-deg 1
+s $T/r_nom --frames 100 --seed 9814 --arm random
+[ -d $T/composites ] || robocal composite --out $T/composites --split heldout --kind composites --per-frame 3 --seed 9815
+[ -d $T/comp10 ] || robocal composite --out $T/comp10 --split heldout --kind composites --per-frame 10 --seed 9915
+python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-third-draw.json \
+  --set "randomised held-out, third draw: synth-3, 4 lenses (seeds 9811-9814)" \
+  --set "composited real backgrounds, third draw (held-out frames, seed 9815)" \
+  --checkpoint model/weights/husky_iiwa-v5.pt --checkpoint model/weights/husky_iiwa.pt \
+  --names v5 v6 --cache $W/frames --json $W/cmp-third.json
+python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-third-draw.json \
+  --set "composited real backgrounds, 10 placements per held-out frame, third draw (seed 9915)" \
+  --checkpoint model/weights/husky_iiwa-v5.pt --checkpoint model/weights/husky_iiwa.pt \
+  --names v5 v6 --cache $W/frames --json $W/cmp-third-comp10.json
