@@ -129,8 +129,9 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
 # Config fields that only change how inference runs the trained weights, so an export may set
 # them (chosen on validation after training): the second stage's heading hypotheses, and the
 # points each head's crop draws (a PointNet pools over any number of them; stacking keeps each
-# head's own, roi_points the first's and roi2_points the second's).
-INFERENCE_FIELDS = ("roi_turns", "roi_points", "roi2_points")
+# head's own, roi_points the first's and roi2_points the second's), and how much the first
+# head's heading certainty weighs in the score.
+INFERENCE_FIELDS = ("roi_turns", "roi_points", "roi2_points", "roi_heading_score")
 
 
 # Config fields a head stacked after another (``then``) may differ in: its own shape, and how
@@ -138,7 +139,7 @@ INFERENCE_FIELDS = ("roi_turns", "roi_points", "roi2_points")
 # the first's proposals and score mode). Every other field, the profile and every first-stage
 # tensor must be the same: the crop, the floor, the points the head was trained on.
 _OWN_HEAD_FIELDS = ("roi_groups", "roi_proposals", "roi_score", "roi_turns", "roi_iters",
-                    "roi_points", "roi_heading_bins")
+                    "roi_points", "roi_heading_bins", "roi_heading_score")
 
 
 # Meta a second stage brings with it: what --heads-from copies and --no-heads drops.

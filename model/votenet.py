@@ -125,6 +125,11 @@ class VoteNetConfig:
     # proposal, while a class picks one mode. roi2_heading_bins: the second head's.
     roi_heading_bins: int = 0
     roi2_heading_bins: int = 0
+    # With heading bins, the score times q ** roi_heading_score, q the first head's
+    # probability within 90 degrees of the heading it chose (``heading_certainty``): a crop
+    # whose front and back the head cannot tell splits its mass between the two and ranks
+    # below one it can. 0: the score as before.
+    roi_heading_score: float = 0.0
     # "product": the second stage's probability times the first stage's score; "roi": the
     # second stage's alone. Measured on the validation set (seed 12000, 200 frames): AP@0.5
     # 0.940 against 0.939, robot-free frames fired on 0 of 33 against 5 (docs/model-card.md).
@@ -160,6 +165,9 @@ class VoteNetConfig:
         if any(h == 1 or h < 0 for h in (self.roi_heading_bins, self.roi2_heading_bins)):
             raise ValueError(f"roi_heading_bins and roi2_heading_bins must be 0 (direct) or "
                              f">= 2, got {self.roi_heading_bins}, {self.roi2_heading_bins}")
+        if self.roi_heading_score < 0 or (self.roi_heading_score and not self.roi_heading_bins):
+            raise ValueError(f"roi_heading_score must be >= 0, and needs roi_heading_bins, got "
+                             f"{self.roi_heading_score} with {self.roi_heading_bins} bins")
         if self.roi_score not in ("roi", "product"):
             raise ValueError(f"roi_score must be 'roi' or 'product', got {self.roi_score!r}")
 
@@ -494,6 +502,18 @@ def roi_correction(roi_out: torch.Tensor, heading_bins: int = 0) -> torch.Tensor
     return bin_to_angle(cls, res * (math.pi / H), H)
 
 
+def heading_certainty(roi_out: torch.Tensor, heading_bins: int) -> torch.Tensor:
+    """(R,4+2H) outputs of a heading-bins head -> (R,) the softmax probability of the bins
+    whose centres lie within 90 degrees (exclusive) of the chosen bin's: about 1 where the
+    head is sure of the heading, about 1/2 where front and back are a toss-up."""
+    H = heading_bins
+    prob = roi_out[:, 4:4 + H].softmax(-1)
+    cls = prob.argmax(-1)
+    gap = torch.remainder(torch.arange(H, device=roi_out.device)[None] - cls[:, None], H)
+    near = torch.minimum(gap, H - gap) * (2 * math.pi / H) < math.pi / 2 - 1e-6
+    return (prob * near).sum(-1)
+
+
 def roi_apply(boxes: torch.Tensor, roi_out: torch.Tensor, heading_bins: int = 0
               ) -> torch.Tensor:
     """(R,7) proposals, (R,4+2) or (R,4+2H) RoiHead outputs -> (R,7) refined boxes (size
@@ -561,7 +581,8 @@ class VoteNet(nn.Module):
         self.proposals = Proposals(cfg)
         self.roi = RoiHead(cfg) if cfg.roi else None
         self.roi2 = RoiHead(replace(cfg, roi_groups=cfg.roi2_groups,
-                                    roi_heading_bins=cfg.roi2_heading_bins)) if cfg.roi2 else None
+                                    roi_heading_bins=cfg.roi2_heading_bins,
+                                    roi_heading_score=0.0)) if cfg.roi2 else None
         self.register_buffer("anchor", torch.tensor(cfg.anchor_size, dtype=torch.float32))
 
     def forward(self, xyz: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -600,6 +621,9 @@ class VoteNet(nn.Module):
             feats, count = roi_crop(xyz, floor, hyp[None], self.cfg, generator)
             out = self.roi(feats[0], count[0])
             p = torch.sigmoid(out[:, 0]).view(M, T)
+            if self.cfg.roi_heading_score:
+                q = heading_certainty(out, self.cfg.roi_heading_bins).view(M, T)
+                p = p * q ** self.cfg.roi_heading_score
             refined = roi_apply(hyp, out, self.cfg.roi_heading_bins)
             boxes = refined if T == 1 else fuse_turns(refined.view(M, T, 7), p)
         p = p.mean(-1)

@@ -643,6 +643,9 @@ def export(
                     "roi2_points of its own (default: the checkpoint's).")] = None,
     roi2_points: Annotated[int | None, typer.Option(
         min=1, help="Points the second head's crop draws (default: the checkpoint's).")] = None,
+    roi_heading_score: Annotated[float | None, typer.Option(
+        min=0.0, help="The score times the first head's heading certainty to this power "
+                      "(a heading-bins head only; 0: not at all).")] = None,
     then: Annotated[Path | None, typer.Option(
         help="A checkpoint on the same first stage whose head runs after this one's, once, "
              "on its boxes (a cascade: version 4 is v4's head, then version 3's).")] = None,
@@ -657,7 +660,8 @@ def export(
     from robocal.model.checkpoint import export_weights  # UsageError for a bad checkpoint
 
     inference = {k: v for k, v in (("roi_turns", roi_turns), ("roi_points", roi_points),
-                                   ("roi2_points", roi2_points)) if v is not None}
+                                   ("roi2_points", roi2_points),
+                                   ("roi_heading_score", roi_heading_score)) if v is not None}
     path = export_weights(checkpoint, out, inference, then=then, heads_from=heads_from,
                           no_heads=no_heads)
     typer.echo(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")

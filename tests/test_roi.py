@@ -39,6 +39,7 @@ from robocal.model.votenet import (
     angle_to_bin,
     fuse_turns,
     get_config,
+    heading_certainty,
     roi_apply,
     roi_crop,
     roi_loss,
@@ -288,6 +289,30 @@ def test_roi_loss_with_heading_bins_is_classification_and_residual() -> None:
                for p in head.parameters())
     with pytest.raises(ValueError, match="roi_heading_bins"):
         get_config("cpu", roi=True, roi_heading_bins=1)
+
+
+def test_heading_certainty_is_the_mass_within_90_degrees_of_the_chosen_bin() -> None:
+    """Against a brute force over bin centres; a head sure of its bin gives about 1, one
+    split between a bin and its opposite about 1/2 (bins exactly 90 degrees off count for
+    neither side)."""
+    g = torch.Generator().manual_seed(3)
+    for bins in (2, 8, 12):
+        out = torch.randn(20, 4 + 2 * bins, generator=g, dtype=torch.float64) * 2
+        got = heading_certainty(out, bins)
+        prob = out[:, 4:4 + bins].softmax(-1).numpy()
+        for r in range(20):
+            k = int(prob[r].argmax())
+            near = [i for i in range(bins)
+                    if np.degrees(abs(_wrap(2 * np.pi * (i - k) / bins))) < 90 - 1e-6]
+            assert got[r].item() == pytest.approx(prob[r, near].sum()), (bins, r)
+    sure = torch.zeros(1, 4 + 24, dtype=torch.float64)
+    sure[0, 4 + 3] = 30.0
+    assert heading_certainty(sure, 12).item() == pytest.approx(1.0)
+    split = torch.zeros(1, 4 + 24, dtype=torch.float64)
+    split[0, 4 + 3] = split[0, 4 + 9] = 30.0
+    assert heading_certainty(split, 12).item() == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="roi_heading_score"):
+        get_config("cpu", roi=True, roi_heading_score=1.0)  # a direct head has no bins
 
 
 def test_roi_targets_are_in_the_proposal_frame() -> None:
@@ -950,6 +975,22 @@ def test_a_head_with_heading_bins_trains_on_fewer_points_and_stacks_either_way(
                                       torch.Generator().manual_seed(det.cfg.infer_seed))
         torch.testing.assert_close(got, b2)
         assert isinstance(det.detect(cloud), list)
+    # --roi-heading-score: the same boxes, each score times the first head's certainty ** g
+    cascade = export_weights(best, tmp_path / "c.pt", then=roi_run.best)
+    scored = Detector.load(export_weights(cascade, tmp_path / "s.pt", {"roi_heading_score": 2.0}),
+                           device="cpu")
+    base = Detector.load(cascade, device="cpu")
+    xyz, fl = torch.from_numpy(cloud)[None], torch.tensor([floor])
+    ones = torch.ones(len(boxes))
+    with torch.no_grad():
+        b_base, p_base = base.model.refine(xyz, fl, boxes, ones, torch.Generator().manual_seed(0))
+        b_s, p_s = scored.model.refine(xyz, fl, boxes, ones, torch.Generator().manual_seed(0))
+        feats, count = roi_crop(xyz, fl, boxes[None], base.cfg, torch.Generator().manual_seed(0))
+        q = heading_certainty(base.model.roi(feats[0], count[0]), 6)
+    torch.testing.assert_close(b_s, b_base)
+    torch.testing.assert_close(p_s, p_base * q ** 2)
+    with pytest.raises(UsageError, match="roi_heading_score"):
+        export_weights(roi_run.best, tmp_path / "x.pt", {"roi_heading_score": 1.0})
 
 
 def test_export_then_stacks_a_head_on_the_same_first_stage(
