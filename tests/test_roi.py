@@ -438,16 +438,22 @@ def test_second_stage_is_optional_and_old_weights_load_strictly() -> None:
     assert heads and all(torch.equal(v5["model"][k], ckpt["model"][k]) for k in heads)
     assert any(not torch.equal(v5["model"][k], v) for k, v in ckpt["model"].items()
                if k not in heads)
-    # The shipped ones (version 6): version 5's first stage, a new first head that
-    # classifies its heading correction into 12 bins, and version 3's head second.
-    model, shipped = load_checkpoint(DEFAULT_WEIGHTS)
+    # Version 6: version 5's first stage, a new first head that classifies its heading
+    # correction into 12 bins, and version 3's head second.
+    model, v6 = load_checkpoint(DEFAULT_WEIGHTS.with_name("husky_iiwa-v6.pt"))
     assert (model.cfg.roi_heading_bins, model.cfg.roi2_heading_bins) == (12, 0)
     assert model.cfg.roi_groups == 64 and model.roi.fc[-1].out_features == 4 + 2 * 12
+    assert model.cfg.roi_heading_score == 0
     first = [k for k in v5["model"] if not k.startswith(("roi.", "roi2."))]
-    assert all(torch.equal(shipped["model"][k], v5["model"][k]) for k in first)
+    assert all(torch.equal(v6["model"][k], v5["model"][k]) for k in first)
     for k, v in v3.items():
         if k.startswith("roi."):
-            assert torch.equal(shipped["model"][k.replace("roi.", "roi2.", 1)], v), k
+            assert torch.equal(v6["model"][k.replace("roi.", "roi2.", 1)], v), k
+    # The shipped ones (version 7): version 6's tensors, its heading certainty in the score.
+    model, shipped = load_checkpoint(DEFAULT_WEIGHTS)
+    assert shipped["config"] == {**v6["config"], "roi_heading_score": 1.0}
+    assert shipped["model"].keys() == v6["model"].keys()
+    assert all(torch.equal(v, v6["model"][k]) for k, v in shipped["model"].items())
 
 
 def test_config_round_trips_the_roi_fields() -> None:

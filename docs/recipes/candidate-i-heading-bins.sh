@@ -71,3 +71,28 @@ python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-third-draw.json \
   --set "composited real backgrounds, 10 placements per held-out frame, third draw (seed 9915)" \
   --checkpoint model/weights/husky_iiwa-v5.pt --checkpoint model/weights/husky_iiwa.pt \
   --names v5 v6 --cache $W/frames --json $W/cmp-third-comp10.json
+
+# Version 7: version 6 (candidate I, model/weights/husky_iiwa-v6.pt) with its heading
+# certainty in the score. Selected on composites of the training split (seed 17200) and a
+# synthetic set (17201): power 0 / 1 / 2 / 4 -> composites 0.473 / 0.495 / 0.489 / 0.486.
+# Judged on a fourth held-out draw (docs/eval/heldout-sets-fourth-draw.json), rendered as the
+# third with seeds 9821-9825 and 9925.
+robocal export model/weights/husky_iiwa-v6.pt $W/v7.pt --roi-heading-score 1
+T=$W/draw4
+s $T/r_real --frames 200 --seed 9821 --arm random --lut $L
+s $T/r_jit1 --frames 200 --seed 9822 --arm random --lut $L --lens-jitter-deg 1
+s $T/r_jit2 --frames 200 --seed 9823 --arm random --lens-jitter-deg 1
+s $T/r_nom --frames 100 --seed 9824 --arm random
+[ -d $T/composites ] || robocal composite --out $T/composites --split heldout --kind composites --per-frame 3 --seed 9825
+[ -d $T/comp10 ] || robocal composite --out $T/comp10 --split heldout --kind composites --per-frame 10 --seed 9925
+python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-fourth-draw.json \
+  --set "randomised held-out, fourth draw: synth-3, 4 lenses (seeds 9821-9824)" \
+  --set "composited real backgrounds, fourth draw (held-out frames, seed 9825)" \
+  --checkpoint model/weights/husky_iiwa-v6.pt --checkpoint $W/v7.pt --names v6 v7 \
+  --cache $W/frames --json $W/cmp-fourth.json
+python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-fourth-draw.json \
+  --set "composited real backgrounds, 10 placements per held-out frame, fourth draw (seed 9925)" \
+  --checkpoint model/weights/husky_iiwa-v6.pt --checkpoint $W/v7.pt --names v6 v7 \
+  --cache $W/frames --json $W/cmp-fourth-comp10.json
+python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets.json --checkpoint $W/v7.pt \
+  --names v7 --json $W/v7-heldout.json
