@@ -21,8 +21,8 @@ for an AP and up to 1.4 times for a difference. Why any of this: the composites 
 robots a draw, and one draw's AP moves by a few hundredths from the next
 (docs/model-card.md, "How far one held-out draw decides"); a rule judged on one draw needs
 the interval beside it. ``--cache`` keeps each detector's per-frame results (one pickle per
-checkpoint and set, keyed by its path and size), so that a second comparison does not run
-a detector again.
+checkpoint and set, keyed by the checkpoint's bytes and the set's paths), so that a second
+comparison does not run a detector again.
 """
 
 from __future__ import annotations
@@ -42,8 +42,10 @@ from robocal.model.evaluate import FrameResult, average_precision, match_frame, 
 
 def frame_results(checkpoint: Path, roots: list[str], cache: Path | None) -> list[FrameResult]:
     """The detector's FrameResult on every usable frame of the datasets, in order."""
-    key = hashlib.sha1(json.dumps([str(checkpoint.resolve()), checkpoint.stat().st_size,
-                                   roots]).encode()).hexdigest()[:16]
+    # Keyed by the weights' bytes, not their path: model/weights/husky_iiwa.pt is whichever
+    # version ships, and two versions' files may be the same size.
+    weights = hashlib.sha1(checkpoint.read_bytes()).hexdigest()
+    key = hashlib.sha1(json.dumps([weights, roots]).encode()).hexdigest()[:16]
     path = cache / f"{checkpoint.stem}-{key}.pkl" if cache else None
     if path is not None and path.exists():
         return pickle.loads(path.read_bytes())

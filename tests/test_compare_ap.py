@@ -81,3 +81,25 @@ def test_scenes_are_drawn_whole() -> None:
         assert "one scene key per frame" in str(e)
     else:
         raise AssertionError("keys of another length were taken")
+
+
+def test_the_cache_is_keyed_by_the_weights_not_their_path(tmp_path: Path) -> None:
+    """The shipped file's path names whichever version ships: weights written over it must
+    not be served the results cached for the weights before them."""
+    from tests.test_server_helpers import write_random_checkpoint
+    from tests.test_votenet import make_dataset
+
+    make_dataset(tmp_path / "data", 2, seed=5)
+    data = tmp_path / "data"
+    ckpt, kept = tmp_path / "shipped.pt", tmp_path / "kept.pt"
+    write_random_checkpoint(ckpt, seed=1)
+    kept.write_bytes(ckpt.read_bytes())
+    first = compare_ap.frame_results(ckpt, [str(data)], tmp_path / "cache")
+    assert len(list((tmp_path / "cache").iterdir())) == 1
+    write_random_checkpoint(ckpt, seed=2)  # another version at the same path
+    compare_ap.frame_results(ckpt, [str(data)], tmp_path / "cache")
+    assert len(list((tmp_path / "cache").iterdir())) == 2
+    ckpt.write_bytes(kept.read_bytes())  # the first again: its results, from the cache
+    again = compare_ap.frame_results(ckpt, [str(data)], tmp_path / "cache")
+    assert len(list((tmp_path / "cache").iterdir())) == 2
+    assert [len(r.boxes) for r in again] == [len(r.boxes) for r in first]
