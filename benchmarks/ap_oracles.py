@@ -33,7 +33,7 @@ import numpy as np
 
 from robocal.geometry.boxes import box_iou_3d, yaw_error
 from robocal.model.dataset import write_atomic
-from robocal.model.evaluate import FrameResult, average_precision, match_frame
+from robocal.model.evaluate import FrameResult
 
 _spec = importlib.util.spec_from_file_location("compare_ap", Path(__file__).parent
                                                / "compare_ap.py")
@@ -45,13 +45,8 @@ ORACLES = ("yaw", "xy", "yaw xy", "flip undone", "backwards dropped")
 
 
 def ap50(results: list[FrameResult]) -> float:
-    scores, tps, n = [], [], 0
-    for r in results:
-        s, t = match_frame(r, 0.5)
-        scores += s
-        tps += t
-        n += int((~r.gt_hard).sum())
-    return average_precision(np.asarray(scores), np.asarray(tps, bool), n)
+    """AP@0.5 of the results as one ranking (as compute_metrics and compare_ap count it)."""
+    return compare_ap.ap_of(compare_ap.matched(results), np.arange(len(results)))
 
 
 def with_oracle(results: list[FrameResult], oracle: str) -> list[FrameResult]:

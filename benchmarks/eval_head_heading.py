@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from robocal.geometry.boxes import yaw_error
 from robocal.model.checkpoint import load_checkpoint
 from robocal.model.dataset import write_atomic
 from robocal.model.roi_train import load_crops
@@ -51,7 +52,7 @@ def heading_errors(checkpoint: Path, data: dict[str, np.ndarray], points: int | 
         out = torch.cat([model.roi(feats[i:i + 1024], count[i:i + 1024])
                          for i in range(0, len(feats), 1024)])
     d = roi_correction(out, model.cfg.roi_heading_bins).numpy()
-    err = np.degrees(np.abs(np.angle(np.exp(1j * (d - d_true)))))
+    err = np.degrees(yaw_error(d, d_true))
     return err, np.degrees(np.abs(d_true))
 
 

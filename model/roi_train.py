@@ -296,7 +296,7 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
             feats = _dropout(feats, g, rcfg.keep_min)
         out = head(feats, t["count"][idx])
         lt = roi_loss(out, t["boxes"][idx], t["gt"][idx], t["label"][idx].long(),
-                      rcfg.w_center, rcfg.w_heading, head.heading_bins)
+                      rcfg.w_center, rcfg.w_heading, cfg.roi_heading_bins)
         return out, {**lt.terms, "_total": lt.total}
 
     def validate() -> dict[str, float]:

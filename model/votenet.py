@@ -448,7 +448,6 @@ class RoiHead(nn.Module):
     def __init__(self, cfg: VoteNetConfig) -> None:
         super().__init__()
         self.groups, self.group_k = cfg.roi_groups, cfg.roi_group_k
-        self.heading_bins = cfg.roi_heading_bins
         c_in = ROI_IN
         if self.groups:
             # over S*k points as one axis (Conv1d): the same MLP, faster here than Conv2d
@@ -461,7 +460,7 @@ class RoiHead(nn.Module):
         for c_in, c_out in zip(fc[:-1], fc[1:], strict=True):
             layers += [nn.Linear(c_in, c_out, bias=False), nn.BatchNorm1d(c_out),
                        nn.ReLU(inplace=True)]
-        heading = 2 * self.heading_bins if self.heading_bins else 2
+        heading = 2 * cfg.roi_heading_bins if cfg.roi_heading_bins else 2
         self.fc = nn.Sequential(*layers, nn.Linear(fc[-1], 1 + 3 + heading))
 
     def group(self, feats: torch.Tensor) -> torch.Tensor:
@@ -497,9 +496,7 @@ def roi_correction(roi_out: torch.Tensor, heading_bins: int = 0) -> torch.Tensor
     if not heading_bins:
         return torch.atan2(roi_out[:, 5], roi_out[:, 4])
     H = heading_bins
-    cls = roi_out[:, 4:4 + H].argmax(-1)
-    res = roi_out[:, 4 + H:4 + 2 * H].gather(-1, cls[:, None])[:, 0]
-    return bin_to_angle(cls, res * (math.pi / H), H)
+    return decode_bins(roi_out[:, 4:4 + H], roi_out[:, 4 + H:4 + 2 * H], H)
 
 
 def heading_certainty(roi_out: torch.Tensor, heading_bins: int) -> torch.Tensor:
@@ -663,12 +660,29 @@ def bin_to_angle(cls: torch.Tensor, res: torch.Tensor, num_bins: int) -> torch.T
     return wrap_yaw(a)
 
 
+def decode_bins(logits: torch.Tensor, res: torch.Tensor, num_bins: int) -> torch.Tensor:
+    """(...,H) bin logits and residuals (normalised by pi / H) -> (...) the most probable
+    bin's angle plus its own residual, wrapped to [-pi, pi)."""
+    cls = logits.argmax(-1)
+    r = res.gather(-1, cls.unsqueeze(-1)).squeeze(-1)
+    return bin_to_angle(cls, r * (math.pi / num_bins), num_bins)
+
+
+def bins_loss(logits: torch.Tensor, res: torch.Tensor, angle: torch.Tensor, num_bins: int,
+              beta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(...,H) bin logits and normalised residuals, (...) true angles -> (...) cross-entropy
+    on the true bin and (...) smooth L1 (``beta``) on its residual, unreduced."""
+    cls, target = angle_to_bin(angle, num_bins)
+    ce = F.cross_entropy(logits.reshape(-1, num_bins), cls.reshape(-1),
+                         reduction="none").view(cls.shape)
+    got = res.gather(-1, cls.unsqueeze(-1)).squeeze(-1)
+    return ce, F.smooth_l1_loss(got, target / (math.pi / num_bins), reduction="none", beta=beta)
+
+
 def decode_yaw(out: dict[str, torch.Tensor], cfg: VoteNetConfig) -> torch.Tensor:
     """(B,P) yaw in [-pi, pi)."""
     if cfg.heading == "bins":
-        cls = out["heading_cls"].argmax(-1)  # (B,P)
-        res = out["heading_res"].gather(-1, cls.unsqueeze(-1)).squeeze(-1)
-        return bin_to_angle(cls, res * (math.pi / cfg.num_heading_bins), cfg.num_heading_bins)
+        return decode_bins(out["heading_cls"], out["heading_res"], cfg.num_heading_bins)
     v = out["heading_vec"]
     return torch.atan2(v[..., 1], v[..., 0])
 
@@ -753,12 +767,8 @@ def votenet_loss(out: dict[str, torch.Tensor], gt_boxes: torch.Tensor, gt_mask: 
 
     # Heading, over the full circle.
     if cfg.heading == "bins":
-        h = cfg.num_heading_bins
-        cls, res = angle_to_bin(gt[..., 6], h)  # (B,P) each
-        cls_loss = F.cross_entropy(out["heading_cls"].reshape(-1, h), cls.reshape(-1),
-                                   reduction="none").view(B, P)
-        pred_res = out["heading_res"].gather(-1, cls.unsqueeze(-1)).squeeze(-1)
-        res_loss = F.smooth_l1_loss(pred_res, res / (math.pi / h), reduction="none", beta=1.0)
+        cls_loss, res_loss = bins_loss(out["heading_cls"], out["heading_res"], gt[..., 6],
+                                       cfg.num_heading_bins, beta=1.0)  # (B,P) each
         heading_loss = ((cfg.heading_cls_weight * cls_loss + res_loss) * posf).sum() / (n_pos + eps)
     else:
         # (cos, sin) regression: a flipped robot is 2 away in one component, never a match.
@@ -804,10 +814,9 @@ def roi_loss(roi_out: torch.Tensor, boxes: torch.Tensor, gt: torch.Tensor,
     cl = F.smooth_l1_loss(roi_out[:, 1:4], offset, reduction="none", beta=0.05).sum(-1)
     if heading_bins:
         H = heading_bins
-        cls, res = angle_to_bin(torch.atan2(heading[:, 1], heading[:, 0]), H)
-        ce = F.cross_entropy(roi_out[:, 4:4 + H], cls, reduction="none")
-        got = roi_out[:, 4 + H:4 + 2 * H].gather(-1, cls[:, None])[:, 0]
-        hl = ce + F.smooth_l1_loss(got, res / (math.pi / H), reduction="none", beta=0.1)
+        ce, rl = bins_loss(roi_out[:, 4:4 + H], roi_out[:, 4 + H:4 + 2 * H],
+                           torch.atan2(heading[:, 1], heading[:, 0]), H, beta=0.1)
+        hl = ce + rl
     else:
         hl = F.smooth_l1_loss(roi_out[:, 4:6], heading, reduction="none", beta=0.1).sum(-1)
     center_loss = torch.where(pos_mask, cl, 0.0).sum() / (pos.sum() + eps)

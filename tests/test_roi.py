@@ -9,6 +9,7 @@ import os
 import shutil
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import NamedTuple
 
 # Before torch's first import, as in test_votenet.py: passive OpenMP waiting on 2 cores.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -869,6 +870,34 @@ def test_export_sets_the_heading_hypotheses_and_refuses_what_it_cannot(
         export_weights(roi_run.best, tmp_path / "y.pt", {"roi_margin_xy": 0.5})
 
 
+class _ByHand(NamedTuple):
+    boxes: torch.Tensor  # the first stage's best roi_proposals boxes
+    xyz: torch.Tensor
+    floor: torch.Tensor
+    k1: int  # the points the first head's crops drew
+    by_hand: torch.Tensor  # both heads run by hand: crop, head, roi_apply, crop, head, apply
+    refined: torch.Tensor  # VoteNet.refine's boxes on the same proposals
+
+
+def _cascade_by_hand(det: Detector, cloud: np.ndarray) -> _ByHand:
+    """A two-head cascade's refine against its heads run one after the other by hand, each
+    drawing its own points and decoding its own heading, with the generator refine uses."""
+    ((first, floor),) = det.first_stage([cloud])
+    boxes = torch.tensor(np.stack([d.box for d in first[: det.cfg.roi_proposals]]),
+                         dtype=torch.float32)
+    xyz, fl = torch.from_numpy(cloud)[None], torch.tensor([floor])
+    g = torch.Generator().manual_seed(det.cfg.infer_seed)
+    with torch.no_grad():
+        feats, count = roi_crop(xyz, fl, boxes[None], det.cfg, g)
+        b1 = roi_apply(boxes, det.model.roi(feats[0], count[0]), det.cfg.roi_heading_bins)
+        cfg2 = replace(det.cfg, roi_points=det.cfg.roi2_points or det.cfg.roi_points)
+        feats2, count2 = roi_crop(xyz, fl, b1[None], cfg2, g)
+        b2 = roi_apply(b1, det.model.roi2(feats2[0], count2[0]), det.cfg.roi2_heading_bins)
+        got, _ = det.model.refine(xyz, fl, boxes, torch.ones(len(boxes)),
+                                  torch.Generator().manual_seed(det.cfg.infer_seed))
+    return _ByHand(boxes, xyz, fl, int(feats.shape[-1]), b2, got)
+
+
 def test_denser_crops_train_a_head_that_runs_on_as_many_points(
     roi_run: RoiRun, tmp_path: Path
 ) -> None:
@@ -898,20 +927,9 @@ def test_denser_crops_train_a_head_that_runs_on_as_many_points(
     det = Detector.load(export_weights(best, tmp_path / "cascade.pt", then=roi_run.best))
     assert (det.cfg.roi_points, det.cfg.roi2_points) == (k, base_k)
     cloud = Dataset(roi_run.data).sample(0).points
-    ((first, floor),) = det.first_stage([cloud])
-    boxes = torch.tensor(np.stack([d.box for d in first[: det.cfg.roi_proposals]]),
-                         dtype=torch.float32)
-    xyz, fl = torch.from_numpy(cloud)[None], torch.tensor([floor])
-    g = torch.Generator().manual_seed(det.cfg.infer_seed)
-    feats, count = roi_crop(xyz, fl, boxes[None], det.cfg, g)
-    assert feats.shape[-1] == k
-    b1 = roi_apply(boxes, det.model.roi(feats[0], count[0]))
-    feats2, count2 = roi_crop(xyz, fl, b1[None], replace(det.cfg, roi_points=base_k), g)
-    b2 = roi_apply(b1, det.model.roi2(feats2[0], count2[0]))
-    with torch.no_grad():
-        got, _ = det.model.refine(xyz, fl, boxes, torch.ones(len(boxes)),
-                                  torch.Generator().manual_seed(det.cfg.infer_seed))
-    torch.testing.assert_close(got, b2)
+    c = _cascade_by_hand(det, cloud)
+    assert c.k1 == k
+    torch.testing.assert_close(c.refined, c.by_hand)
     res = robocal("export", str(tmp_path / "cascade.pt"), str(tmp_path / "k.pt"),
                   "--roi-points", str(base_k), "--roi2-points", str(k))
     assert res.returncode == 0, res.stderr
@@ -966,27 +984,15 @@ def test_a_head_with_heading_bins_trains_on_fewer_points_and_stacks_either_way(
     for first, then, bins in ((best, roi_run.best, (6, 0)), (roi_run.best, best, (0, 6))):
         det = Detector.load(export_weights(first, tmp_path / "c.pt", then=then), device="cpu")
         assert (det.cfg.roi_heading_bins, det.cfg.roi2_heading_bins) == bins
-        ((dets, floor),) = det.first_stage([cloud])
-        boxes = torch.tensor(np.stack([d.box for d in dets[: det.cfg.roi_proposals]]),
-                             dtype=torch.float32)
-        xyz, fl = torch.from_numpy(cloud)[None], torch.tensor([floor])
-        g = torch.Generator().manual_seed(det.cfg.infer_seed)
-        feats, count = roi_crop(xyz, fl, boxes[None], det.cfg, g)
-        with torch.no_grad():
-            b1 = roi_apply(boxes, det.model.roi(feats[0], count[0]), bins[0])
-            cfg2 = replace(det.cfg, roi_points=det.cfg.roi2_points)
-            feats2, count2 = roi_crop(xyz, fl, b1[None], cfg2, g)
-            b2 = roi_apply(b1, det.model.roi2(feats2[0], count2[0]), bins[1])
-            got, _ = det.model.refine(xyz, fl, boxes, torch.ones(len(boxes)),
-                                      torch.Generator().manual_seed(det.cfg.infer_seed))
-        torch.testing.assert_close(got, b2)
+        c = _cascade_by_hand(det, cloud)
+        torch.testing.assert_close(c.refined, c.by_hand)
         assert isinstance(det.detect(cloud), list)
     # --roi-heading-score: the same boxes, each score times the first head's certainty ** g
     cascade = export_weights(best, tmp_path / "c.pt", then=roi_run.best)
     scored = Detector.load(export_weights(cascade, tmp_path / "s.pt", {"roi_heading_score": 2.0}),
                            device="cpu")
     base = Detector.load(cascade, device="cpu")
-    xyz, fl = torch.from_numpy(cloud)[None], torch.tensor([floor])
+    boxes, xyz, fl = _cascade_by_hand(base, cloud)[:3]
     ones = torch.ones(len(boxes))
     with torch.no_grad():
         b_base, p_base = base.model.refine(xyz, fl, boxes, ones, torch.Generator().manual_seed(0))

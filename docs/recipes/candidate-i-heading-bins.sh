@@ -50,49 +50,47 @@ python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets.json --checkpoin
 python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets-fresh.json \
   --checkpoint $W/candidate-i.pt --names "candidate I" --json $W/candidate-i-fresh.json
 
-# A third held-out draw, rendered after version 6 was shipped and read by nothing before:
-# the randomised sets (9811-9814) and the composites (3 per frame, 9815; 10 per frame,
-# 9915), paths in docs/eval/heldout-sets-third-draw.json (/tmp/v11/draw3 here). Version 5
-# against version 6 on it: docs/model-card.md, "Version 6".
-L=model/lenses/hl2_longthrow_uv2xy_hl2ss.npy T=$W/draw3
+# A held-out draw as the fresh one: draw DIR SEED means the randomised sets SEED1-SEED4, the
+# composites 3 a frame SEED5 and 10 a frame 99${SEED:2}5 (981 -> 9811-9815, 9915).
+L=model/lenses/hl2_longthrow_uv2xy_hl2ss.npy
 s() { [ -f "$1/meta.json" ] || robocal synth --out "$@" --workers 2; }
-s $T/r_real --frames 200 --seed 9811 --arm random --lut $L
-s $T/r_jit1 --frames 200 --seed 9812 --arm random --lut $L --lens-jitter-deg 1
-s $T/r_jit2 --frames 200 --seed 9813 --arm random --lens-jitter-deg 1
-s $T/r_nom --frames 100 --seed 9814 --arm random
-[ -d $T/composites ] || robocal composite --out $T/composites --split heldout --kind composites --per-frame 3 --seed 9815
-[ -d $T/comp10 ] || robocal composite --out $T/comp10 --split heldout --kind composites --per-frame 10 --seed 9915
-python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-third-draw.json \
-  --set "randomised held-out, third draw: synth-3, 4 lenses (seeds 9811-9814)" \
-  --set "composited real backgrounds, third draw (held-out frames, seed 9815)" \
-  --checkpoint model/weights/husky_iiwa-v5.pt --checkpoint model/weights/husky_iiwa.pt \
-  --names v5 v6 --cache $W/frames --json $W/cmp-third.json
-python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-third-draw.json \
-  --set "composited real backgrounds, 10 placements per held-out frame, third draw (seed 9915)" \
-  --checkpoint model/weights/husky_iiwa-v5.pt --checkpoint model/weights/husky_iiwa.pt \
-  --names v5 v6 --cache $W/frames --json $W/cmp-third-comp10.json
+draw() {
+  local T=$1 S=$2
+  s $T/r_real --frames 200 --seed ${S}1 --arm random --lut $L
+  s $T/r_jit1 --frames 200 --seed ${S}2 --arm random --lut $L --lens-jitter-deg 1
+  s $T/r_jit2 --frames 200 --seed ${S}3 --arm random --lens-jitter-deg 1
+  s $T/r_nom --frames 100 --seed ${S}4 --arm random
+  [ -d $T/composites ] || robocal composite --out $T/composites --split heldout \
+    --kind composites --per-frame 3 --seed ${S}5
+  [ -d $T/comp10 ] || robocal composite --out $T/comp10 --split heldout \
+    --kind composites --per-frame 10 --seed 99${S:2}5
+}
+# judge SETS_JSON ORDINAL SEED A B NAME_A NAME_B OUT: A against B on that draw's issue's set
+# (randomised and 3-a-frame composites pooled) and on its 10-a-frame composites.
+judge() {
+  python benchmarks/compare_ap.py --sets $1 \
+    --set "randomised held-out, $2 draw: synth-3, 4 lenses (seeds ${3}1-${3}4)" \
+    --set "composited real backgrounds, $2 draw (held-out frames, seed ${3}5)" \
+    --checkpoint $4 --checkpoint $5 --names $6 $7 --cache $W/frames --json $8.json
+  python benchmarks/compare_ap.py --sets $1 \
+    --set "composited real backgrounds, 10 placements per held-out frame, $2 draw (seed 99${3:2}5)" \
+    --checkpoint $4 --checkpoint $5 --names $6 $7 --cache $W/frames --json $8-comp10.json
+}
+
+# A third held-out draw, rendered after version 6 was shipped and read by nothing before
+# (paths in docs/eval/heldout-sets-third-draw.json; /tmp/v11/draw3 here). Version 5 against
+# version 6 on it: docs/model-card.md, "Version 6".
+draw $W/draw3 981
+judge docs/eval/heldout-sets-third-draw.json third 981 $V5 model/weights/husky_iiwa-v6.pt \
+  v5 v6 $W/cmp-third
 
 # Version 7: version 6 (candidate I, model/weights/husky_iiwa-v6.pt) with its heading
 # certainty in the score. Selected on composites of the training split (seed 17200) and a
 # synthetic set (17201): power 0 / 1 / 2 / 4 -> composites 0.473 / 0.495 / 0.489 / 0.486.
-# Judged on a fourth held-out draw (docs/eval/heldout-sets-fourth-draw.json), rendered as the
-# third with seeds 9821-9825 and 9925.
+# Judged on a fourth held-out draw (docs/eval/heldout-sets-fourth-draw.json).
 robocal export model/weights/husky_iiwa-v6.pt $W/v7.pt --roi-heading-score 1
-T=$W/draw4
-s $T/r_real --frames 200 --seed 9821 --arm random --lut $L
-s $T/r_jit1 --frames 200 --seed 9822 --arm random --lut $L --lens-jitter-deg 1
-s $T/r_jit2 --frames 200 --seed 9823 --arm random --lens-jitter-deg 1
-s $T/r_nom --frames 100 --seed 9824 --arm random
-[ -d $T/composites ] || robocal composite --out $T/composites --split heldout --kind composites --per-frame 3 --seed 9825
-[ -d $T/comp10 ] || robocal composite --out $T/comp10 --split heldout --kind composites --per-frame 10 --seed 9925
-python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-fourth-draw.json \
-  --set "randomised held-out, fourth draw: synth-3, 4 lenses (seeds 9821-9824)" \
-  --set "composited real backgrounds, fourth draw (held-out frames, seed 9825)" \
-  --checkpoint model/weights/husky_iiwa-v6.pt --checkpoint $W/v7.pt --names v6 v7 \
-  --cache $W/frames --json $W/cmp-fourth.json
-python benchmarks/compare_ap.py --sets docs/eval/heldout-sets-fourth-draw.json \
-  --set "composited real backgrounds, 10 placements per held-out frame, fourth draw (seed 9925)" \
-  --checkpoint model/weights/husky_iiwa-v6.pt --checkpoint $W/v7.pt --names v6 v7 \
-  --cache $W/frames --json $W/cmp-fourth-comp10.json
+draw $W/draw4 982
+judge docs/eval/heldout-sets-fourth-draw.json fourth 982 model/weights/husky_iiwa-v6.pt \
+  $W/v7.pt v6 v7 $W/cmp-fourth
 python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets.json --checkpoint $W/v7.pt \
   --names v7 --json $W/v7-heldout.json
