@@ -38,7 +38,14 @@ from robocal.model.checkpoint import TRAINING_ONLY_KEYS, read_checkpoint, save_a
 from robocal.model.dataset import Dataset
 from robocal.model.detector import Detector
 from robocal.model.train import usable_indices
-from robocal.model.votenet import VoteNet, VoteNetConfig, roi_crop, roi_loss
+from robocal.model.votenet import (
+    VoteNet,
+    VoteNetConfig,
+    roi_crop,
+    roi_loss,
+    rotate_yaw,
+    wrap_yaw,
+)
 
 
 @dataclass(frozen=True)
@@ -196,6 +203,16 @@ class RoiTrainConfig:
     # points are in a random order, and a crop with fewer inside repeats them in the same
     # order), so one set of dense crops trains heads of any smaller K.
     points: int = 0
+    # Each step draws a crop's ``points`` slots at random among the distinct points it holds
+    # (a crop holding fewer than ``points`` keeps its first slots, the repeats inference
+    # draws): a random K-subset of a random 2048-subset is a random K-subset, so each epoch
+    # sees new draws of the same crops. Off: the first ``points`` slots every step (the
+    # sixth version's head). Validation always reads the first slots.
+    resample: bool = False
+    # Share of each batch's crops mirrored left to right in the proposal's frame (y -> -y,
+    # the truth's offset y and heading correction negated). The base is symmetric about its
+    # x-z plane and the arm's mirror pose (joints 1, 3, 5, 7 negated) is within its limits.
+    mirror_prob: float = 0.0
 
 
 def load_crops(files: Sequence[str | Path]) -> dict[str, np.ndarray]:
@@ -221,6 +238,35 @@ def _dropout(feats: torch.Tensor, g: torch.Generator, keep_min: float) -> torch.
     keep = (keep_min + (1 - keep_min) * torch.rand(R, generator=g)) * K
     slot = torch.arange(K)[None] % keep.long().clamp(min=1)[:, None]  # (R,K)
     return feats.gather(2, slot[:, None, :].expand_as(feats))
+
+
+def resample_crops(feats: torch.Tensor, count: torch.Tensor, k: int, g: torch.Generator
+              ) -> torch.Tensor:
+    """(R,C,H) crops holding min(count, H) distinct points in their first slots -> (R,C,k):
+    k of those drawn at random without repeats; a crop with fewer than k keeps its first k
+    slots (its points repeated in order, as ``roi_crop`` draws them)."""
+    R, _, H = feats.shape
+    distinct = count.clamp(max=H)  # (R,)
+    keys = torch.rand(R, H, generator=g)
+    keys = torch.where(torch.arange(H)[None] < distinct[:, None], keys, 2.0)  # repeats last
+    drawn = keys.argsort(dim=1)[:, :k]  # (R,k)
+    idx = torch.where((distinct >= k)[:, None], drawn, torch.arange(k)[None])
+    return feats.gather(2, idx[:, None, :].expand(-1, feats.shape[1], -1))
+
+
+def mirror_crops(feats: torch.Tensor, boxes: torch.Tensor, gt: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Crops (R,ROI_IN,K) and their truths (R,7) mirrored through each proposal's x-z plane:
+    the crop's y negated (the region is symmetric in y) and the truth reflected with it, so
+    that its offset y and heading correction d change sign. boxes (R,7) the proposals."""
+    feats = feats.clone()
+    feats[:, 1] = -feats[:, 1]
+    local = rotate_yaw(gt[:, :3] - boxes[:, :3], -boxes[:, 6])
+    local = local * local.new_tensor([1.0, -1.0, 1.0])
+    out = gt.clone()
+    out[:, :3] = boxes[:, :3] + rotate_yaw(local, boxes[:, 6])
+    out[:, 6] = wrap_yaw(2 * boxes[:, 6] - gt[:, 6])
+    return feats, out
 
 
 def _batches(n: int, bs: int, g: torch.Generator) -> list[torch.Tensor]:
@@ -259,7 +305,7 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
         given = f"points {points}" if rcfg.points else f"the crops hold {held}"
         raise ValueError(f"{checkpoint}'s head crops {cfg.roi_points} points, {given}: train "
                          "a new head on a first stage alone")
-    if points < held:
+    if points < held and not rcfg.resample:
         data["feats"] = np.ascontiguousarray(data["feats"][..., :points])
     cfg = cfg if cfg.roi else replace(cfg, roi=True, roi_groups=rcfg.roi_groups,
                                       roi_points=points, roi_heading_bins=rcfg.roi_heading_bins)
@@ -291,11 +337,19 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
         log("no validation crops: best.pt is the last epoch's")
 
     def step(idx: torch.Tensor, g: torch.Generator | None) -> tuple[torch.Tensor, dict]:
-        feats = t["feats"][idx].float()
+        feats, boxes, gt = t["feats"][idx].float(), t["boxes"][idx], t["gt"][idx]
+        if g is None or not rcfg.resample:
+            feats = feats[..., :points]  # the first slots (already cut unless resampling)
+        else:
+            feats = resample_crops(feats, t["count"][idx], points, g)
+        if g is not None and rcfg.mirror_prob > 0:
+            m = torch.rand(len(idx), generator=g) < rcfg.mirror_prob
+            if m.any():
+                feats[m], gt[m] = mirror_crops(feats[m], boxes[m], gt[m])
         if g is not None:
             feats = _dropout(feats, g, rcfg.keep_min)
         out = head(feats, t["count"][idx])
-        lt = roi_loss(out, t["boxes"][idx], t["gt"][idx], t["label"][idx].long(),
+        lt = roi_loss(out, boxes, gt, t["label"][idx].long(),
                       rcfg.w_center, rcfg.w_heading, cfg.roi_heading_bins)
         return out, {**lt.terms, "_total": lt.total}
 

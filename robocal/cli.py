@@ -608,6 +608,13 @@ def train_roi(
     points: Annotated[int, typer.Option(
         min=0, help="Points a new head draws per crop (0: all the crops hold; fewer: the "
                     "first of each crop's, as a crop of that many would draw).")] = 0,
+    resample_points: Annotated[bool, typer.Option(
+        "--resample-points", help="With --points fewer than the crops hold: each step draws "
+                                  "them at random among a crop's points, not its first.")
+    ] = False,
+    mirror: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="Share of crops mirrored left to right in the proposal's "
+                               "frame, their truth with them.")] = 0.0,
 ) -> None:
     """Train the detector's second stage on crops; writes the first stage plus the head."""
     if heading_bins == 1:
@@ -625,7 +632,7 @@ def train_roi(
 
     rcfg = RoiTrainConfig(time_budget_min=time_budget, lr=lr, batch_size=batch_size,
                           threads=threads, roi_groups=groups, roi_heading_bins=heading_bins,
-                          points=points)
+                          points=points, resample=resample_points, mirror_prob=mirror)
     with _refused(ValueError):  # no crops in the files
         best = run(crops_dir, checkpoint or DEFAULT_WEIGHTS, out, rcfg, log=typer.echo)
     typer.echo(f"best: {best}")

@@ -30,6 +30,8 @@ from robocal.model.roi_train import (
     jittered_boxes,
     label_boxes,
     load_crops,
+    mirror_crops,
+    resample_crops,
     train_roi,
 )
 from robocal.model.votenet import (
@@ -956,6 +958,80 @@ def test_a_crops_first_slots_are_the_crop_of_fewer_points() -> None:
     torch.testing.assert_close(big[..., :128], small, rtol=0, atol=0)
 
 
+def test_resampled_crops_are_k_distinct_points_of_each_crop_or_its_repeats() -> None:
+    """RoiTrainConfig.resample: a crop holding at least k distinct points gives k of them,
+    none twice, different from draw to draw; one holding fewer gives its first k slots (its
+    points repeated in order, what roi_crop draws with K = k)."""
+    rng = np.random.default_rng(0)
+    held, k = 64, 16
+    count = torch.tensor([0, 5, 16, 40, 64, 500])
+    feats = torch.zeros(len(count), ROI_IN, held)
+    for i, c in enumerate(count.tolist()):
+        pts = torch.tensor(rng.uniform(-1, 1, (ROI_IN, max(c, 1))), dtype=torch.float32)
+        n = min(c, held)
+        feats[i] = pts[:, torch.arange(held) % max(n, 1)] if c else 0.0
+    a = resample_crops(feats, count, k, torch.Generator().manual_seed(1))
+    b = resample_crops(feats, count, k, torch.Generator().manual_seed(2))
+    assert a.shape == (len(count), ROI_IN, k)
+    for i, c in enumerate(count.tolist()):
+        n = min(c, held)
+        if n < k:  # the first k slots, as they are
+            torch.testing.assert_close(a[i], feats[i, :, :k], rtol=0, atol=0)
+            continue
+        distinct = {tuple(p) for p in feats[i, :, :n].T.tolist()}
+        got = [tuple(p) for p in a[i].T.tolist()]
+        assert len(set(got)) == k and set(got) <= distinct  # k of its points, none twice
+        if n > k:
+            assert not torch.equal(a[i], b[i])
+
+
+def test_mirrored_crops_are_the_crops_of_the_mirrored_cloud_and_negate_the_targets() -> None:
+    """mirror_crops against ground truth: reflecting the cloud and the true box through a
+    proposal's x-z plane and cropping again gives the crop with y negated (same draw: the
+    region is symmetric in y); the truth's targets are the old ones with the offset's y and
+    the heading correction negated; mirroring twice is the identity."""
+    xyz, floor, boxes = _random_cloud_and_boxes(3, n=2000, m=5)
+    cfg = CROP_CFG
+    bt, gt = _boxes_and_truths(5, r=boxes.shape[1])
+    bt, gt = boxes[0].double(), gt.double()
+    gt[:, :3] = bt[:, :3] + 0.2 * (gt[:, :3] - gt[:, :3].mean(0))  # near each proposal
+    inside = 0
+    for j in range(len(bt)):
+        box = bt[j:j + 1]
+        # The reflection through the proposal's x-z plane, in the cloud's frame (brute force)
+        c, s = math.cos(float(box[0, 6])), math.sin(float(box[0, 6]))
+        rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+        refl = rot @ torch.diag(torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64)) @ rot.T
+        cloud = xyz[:1].double()
+        mirrored = (cloud - box[:, :3]) @ refl.T + box[:, :3]
+        f, n = roi_crop(cloud.float(), floor[:1], box[None].float(), cfg,
+                        torch.Generator().manual_seed(9))
+        fm, nm = roi_crop(mirrored.float(), floor[:1], box[None].float(), cfg,
+                          torch.Generator().manual_seed(9))
+        assert n.tolist() == nm.tolist()
+        inside += int(n.sum() > 0)
+        got, g_m = mirror_crops(f[0], box.float(), gt[j:j + 1].float())
+        torch.testing.assert_close(got, fm[0], rtol=0, atol=1e-5)
+        # The truth reflected as the cloud was: its centre by the matrix, its yaw mirrored
+        want_c = (gt[j:j + 1, :3] - box[:, :3]) @ refl.T + box[:, :3]
+        torch.testing.assert_close(g_m[:, :3].double(), want_c, rtol=0, atol=1e-5)
+        fwd = torch.stack([torch.cos(gt[j, 6]), torch.sin(gt[j, 6]), torch.tensor(0.0).double()])
+        want_fwd = refl @ fwd
+        err = _wrap(float(g_m[0, 6]) - math.atan2(float(want_fwd[1]), float(want_fwd[0])))
+        assert abs(err) < 1e-5
+    assert inside >= 3  # crops with points in them
+    offset, heading = roi_targets(bt, gt)
+    _, g_m = mirror_crops(torch.zeros(len(bt), ROI_IN, 4, dtype=torch.float64), bt, gt)
+    offset_m, heading_m = roi_targets(bt, g_m)
+    flip = torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(offset_m, offset * flip)
+    torch.testing.assert_close(heading_m, heading * flip[:2])
+    torch.testing.assert_close(g_m[:, 3:6], gt[:, 3:6])
+    _, back = mirror_crops(torch.zeros(len(bt), ROI_IN, 4, dtype=torch.float64), bt, g_m)
+    torch.testing.assert_close(back[:, :6], gt[:, :6])
+    assert np.abs(_wrap((back[:, 6] - gt[:, 6]).numpy())).max() < 1e-9
+
+
 def test_a_head_with_heading_bins_trains_on_fewer_points_and_stacks_either_way(
     roi_run: RoiRun, tmp_path: Path
 ) -> None:
@@ -977,6 +1053,16 @@ def test_a_head_with_heading_bins_trains_on_fewer_points_and_stacks_either_way(
     with pytest.raises(ValueError, match=f"points {held + 1}: the crops hold {held}"):
         train_roi(roi_run.crops, roi_run.first, tmp_path / "x",
                   RoiTrainConfig(time_budget_min=0.05, points=held + 1), log=lambda _: None)
+    # Resampled points and mirrored crops: the same head's shape, trained on with either.
+    res = robocal("train-roi", *map(str, roi_run.crops), "--checkpoint", str(roi_run.first),
+                  "--out", str(tmp_path / "aug"), "--heading-bins", "6", "--points",
+                  str(fewer), "--groups", "4", "--time-budget", "0.05", "--threads", "1",
+                  "--resample-points", "--mirror", "0.5")
+    assert res.returncode == 0, res.stderr
+    aug, _ = load_checkpoint(tmp_path / "aug" / "best.pt")
+    assert (aug.cfg.roi_heading_bins, aug.cfg.roi_points) == (6, fewer)
+    meta = read_checkpoint(tmp_path / "aug" / "best.pt")["meta"]["roi"]["roi_train_config"]
+    assert (meta["resample"], meta["mirror_prob"]) == (True, 0.5)
     res = robocal("train-roi", *map(str, roi_run.crops), "--out", str(tmp_path / "y"),
                   "--heading-bins", "1")
     assert res.returncode == 2 and "--heading-bins 1" in res.stderr
