@@ -139,7 +139,7 @@ INFERENCE_FIELDS = ("roi_turns", "roi_points", "roi2_points", "roi_heading_score
 # the first's proposals and score mode). Every other field, the profile and every first-stage
 # tensor must be the same: the crop, the floor, the points the head was trained on.
 _OWN_HEAD_FIELDS = ("roi_groups", "roi_proposals", "roi_score", "roi_turns", "roi_iters",
-                    "roi_points", "roi_heading_bins", "roi_heading_score")
+                    "roi_points", "roi_heading_bins", "roi_heading_score", "roi_floor_cut")
 
 
 # Meta a second stage brings with it: what --heads-from copies and --no-heads drops.
@@ -184,7 +184,8 @@ def _stack_head(ckpt: dict[str, Any], path: str | Path, then: str | Path) -> Non
     # The second head's points written out, not left to follow roi_points: an export that
     # later sets the first head's leaves the second drawing what it was trained on.
     ckpt["config"] = {**ckpt["config"], "roi2": True, "roi2_groups": b.roi_groups,
-                      "roi2_points": b.roi_points, "roi2_heading_bins": b.roi_heading_bins}
+                      "roi2_points": b.roi_points, "roi2_heading_bins": b.roi_heading_bins,
+                      "roi2_floor_cut": b.roi_floor_cut}
     meta_b = other.get("meta", {})
     ckpt["meta"] = {**ckpt.get("meta", {}), "roi2": {
         **meta_b.get("roi", {}), "roi_saved_at": meta_b.get("roi_saved_at"), "from": str(then)}}

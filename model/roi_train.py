@@ -118,7 +118,8 @@ def build_crops(data: Sequence[str | Path], checkpoint: str | Path | None, out_d
     if len(passes) != len(data):
         raise ValueError("passes: one count per dataset")
     det = Detector.load(checkpoint, device="cpu")
-    cfg = replace(det.cfg, roi_points=ccfg.points) if ccfg.points else det.cfg
+    # Crops keep the floor whatever the detector's head cuts: train-roi cuts it, or not.
+    cfg = replace(det.cfg, roi_points=ccfg.points or det.cfg.roi_points, roi_floor_cut=0.0)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
@@ -213,6 +214,10 @@ class RoiTrainConfig:
     # the truth's offset y and heading correction negated). The base is symmetric about its
     # x-z plane and the arm's mirror pose (joints 1, 3, 5, 7 negated) is within its limits.
     mirror_prob: float = 0.0
+    # A new head's VoteNetConfig.roi_floor_cut (m; ignored when the checkpoint has a head,
+    # which keeps its own): the floor's points left out of each crop before its points are
+    # drawn, in training as in inference.
+    roi_floor_cut: float = 0.0
 
 
 def load_crops(files: Sequence[str | Path]) -> dict[str, np.ndarray]:
@@ -240,18 +245,33 @@ def _dropout(feats: torch.Tensor, g: torch.Generator, keep_min: float) -> torch.
     return feats.gather(2, slot[:, None, :].expand_as(feats))
 
 
-def resample_crops(feats: torch.Tensor, count: torch.Tensor, k: int, g: torch.Generator
-              ) -> torch.Tensor:
-    """(R,C,H) crops holding min(count, H) distinct points in their first slots -> (R,C,k):
-    k of those drawn at random without repeats; a crop with fewer than k keeps its first k
-    slots (its points repeated in order, as ``roi_crop`` draws them)."""
-    R, _, H = feats.shape
-    distinct = count.clamp(max=H)  # (R,)
-    keys = torch.rand(R, H, generator=g)
-    keys = torch.where(torch.arange(H)[None] < distinct[:, None], keys, 2.0)  # repeats last
-    drawn = keys.argsort(dim=1)[:, :k]  # (R,k)
-    idx = torch.where((distinct >= k)[:, None], drawn, torch.arange(k)[None])
-    return feats.gather(2, idx[:, None, :].expand(-1, feats.shape[1], -1))
+def resample_crops(feats: torch.Tensor, count: torch.Tensor, k: int,
+                   g: torch.Generator | None, floor_cut: float = 0.0
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(R,C,H) crops, each holding min(count, H) distinct points in its first slots (count
+    (R,) the points inside its region) -> (R,C,k) crops and their counts, as ``roi_crop``
+    with K = k would draw them: k of the points drawn at random without repeats (g None:
+    the first k, in order); a crop holding fewer keeps them all, repeated in order; none:
+    zeros. With ``floor_cut`` (m) the points whose height above the floor (channel 3, / 2 m)
+    is below it are not drawn, and the count is the share of the region's points above it
+    (exact where the crop holds every point of its region)."""
+    R, C, H = feats.shape
+    slot = torch.arange(H)
+    valid = slot[None] < count.clamp(max=H)[:, None]  # (R,H) distinct points
+    if floor_cut > 0:
+        valid &= feats[:, 3].float() * 2.0 >= floor_cut
+    n = valid.sum(1)  # (R,)
+    keys = torch.rand(R, H, generator=g) if g is not None else slot[None].float() / H
+    order = torch.where(valid, keys, 2.0).argsort(dim=1)  # the drawable ones first
+    take = torch.arange(k)[None] % n.clamp(min=1)[:, None]  # (R,k): fewer than k: repeats
+    idx = order.gather(1, take)
+    out = feats.gather(2, idx[:, None, :].expand(-1, C, -1))
+    out = torch.where((n > 0)[:, None, None], out, torch.zeros_like(out))
+    if floor_cut > 0:
+        full = count <= H
+        share = n.float() / count.clamp(min=1).clamp(max=H).float()
+        count = torch.where(full, n, torch.round(count.float() * share).long())
+    return out, count.to(torch.long)
 
 
 def mirror_crops(feats: torch.Tensor, boxes: torch.Tensor, gt: torch.Tensor
@@ -305,10 +325,14 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
         given = f"points {points}" if rcfg.points else f"the crops hold {held}"
         raise ValueError(f"{checkpoint}'s head crops {cfg.roi_points} points, {given}: train "
                          "a new head on a first stage alone")
-    if points < held and not rcfg.resample:
-        data["feats"] = np.ascontiguousarray(data["feats"][..., :points])
     cfg = cfg if cfg.roi else replace(cfg, roi=True, roi_groups=rcfg.roi_groups,
-                                      roi_points=points, roi_heading_bins=rcfg.roi_heading_bins)
+                                      roi_points=points, roi_heading_bins=rcfg.roi_heading_bins,
+                                      roi_floor_cut=rcfg.roi_floor_cut)
+    # Drawn afresh each step (resampled, or the floor cut first): every slot is kept;
+    # otherwise each crop's first slots are what the head draws.
+    redraw = rcfg.resample or cfg.roi_floor_cut > 0
+    if points < held and not redraw:
+        data["feats"] = np.ascontiguousarray(data["feats"][..., :points])
     # Point dropout keeps the first keep_min * K slots of a crop and repeats them; centres
     # beyond those would be repeats in training and not at inference.
     if cfg.roi_groups > rcfg.keep_min * cfg.roi_points:
@@ -338,17 +362,17 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
 
     def step(idx: torch.Tensor, g: torch.Generator | None) -> tuple[torch.Tensor, dict]:
         feats, boxes, gt = t["feats"][idx].float(), t["boxes"][idx], t["gt"][idx]
-        if g is None or not rcfg.resample:
-            feats = feats[..., :points]  # the first slots (already cut unless resampling)
-        else:
-            feats = resample_crops(feats, t["count"][idx], points, g)
+        count = t["count"][idx]
+        if redraw:  # validation (g None) draws each crop's first points
+            feats, count = resample_crops(feats, count, points,
+                                          g if rcfg.resample else None, cfg.roi_floor_cut)
         if g is not None and rcfg.mirror_prob > 0:
             m = torch.rand(len(idx), generator=g) < rcfg.mirror_prob
             if m.any():
                 feats[m], gt[m] = mirror_crops(feats[m], boxes[m], gt[m])
         if g is not None:
             feats = _dropout(feats, g, rcfg.keep_min)
-        out = head(feats, t["count"][idx])
+        out = head(feats, count)
         lt = roi_loss(out, boxes, gt, t["label"][idx].long(),
                       rcfg.w_center, rcfg.w_heading, cfg.roi_heading_bins)
         return out, {**lt.terms, "_total": lt.total}

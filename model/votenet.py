@@ -130,6 +130,13 @@ class VoteNetConfig:
     # whose front and back the head cannot tell splits its mass between the two and ranks
     # below one it can. 0: the score as before.
     roi_heading_score: float = 0.0
+    # Points within roi_floor_cut (m) of the floor are left out of the first head's crops
+    # (roi2_floor_cut: the second head's). The crop region reaches 0.2 m below the box and
+    # 0.3 m beyond it, and more than half of a robot's crop points are floor (55 % within 3
+    # cm, the tenth session's crops), which says nothing of its front or back: cut, the head
+    # draws twice the robot's points for the same K. 0: the floor kept (versions 3 to 7).
+    roi_floor_cut: float = 0.0
+    roi2_floor_cut: float = 0.0
     # "product": the second stage's probability times the first stage's score; "roi": the
     # second stage's alone. Measured on the validation set (seed 12000, 200 frames): AP@0.5
     # 0.940 against 0.939, robot-free frames fired on 0 of 33 against 5 (docs/model-card.md).
@@ -168,6 +175,9 @@ class VoteNetConfig:
         if self.roi_heading_score < 0 or (self.roi_heading_score and not self.roi_heading_bins):
             raise ValueError(f"roi_heading_score must be >= 0, and needs roi_heading_bins, got "
                              f"{self.roi_heading_score} with {self.roi_heading_bins} bins")
+        if self.roi_floor_cut < 0 or self.roi2_floor_cut < 0:
+            raise ValueError(f"roi_floor_cut and roi2_floor_cut must be >= 0, got "
+                             f"{self.roi_floor_cut}, {self.roi2_floor_cut}")
         if self.roi_score not in ("roi", "product"):
             raise ValueError(f"roi_score must be 'roi' or 'product', got {self.roi_score!r}")
 
@@ -378,6 +388,7 @@ class Proposals(nn.Module):
 # -----------------------------------------------------------------------------------------
 # Second stage: each proposal's neighbourhood, in the proposal's frame, judged and refined
 
+_FAR = 1e6  # m: a point there is inside no crop region
 ROI_IN = 4  # per crop point: x, y, z in the region (each in [-1, 1]), height above the floor
 
 
@@ -412,7 +423,8 @@ def roi_crop(xyz: torch.Tensor, floor: torch.Tensor, boxes: torch.Tensor, cfg: V
     count (B,M), the points in each region (K = cfg.roi_points). Features: the point in the
     region's frame scaled to [-1, 1] (x forward along the box's yaw), and its height above
     the floor / 2 m. K points drawn at random among those inside (``generator``: seeded at
-    inference, so a cloud gives one answer); fewer inside: repeated; none: zeros.
+    inference, so a cloud gives one answer); fewer inside: repeated; none: zeros. With
+    ``cfg.roi_floor_cut`` the points below floor + cut are inside no region.
     """
     B, N, _ = xyz.shape
     M, K = boxes.shape[1], cfg.roi_points
@@ -422,7 +434,11 @@ def roi_crop(xyz: torch.Tensor, floor: torch.Tensor, boxes: torch.Tensor, cfg: V
     centre, half = roi_region(boxes, cfg)  # (B,M,3) each, in the box's frame
     # The draw: the first K inside points in a random order of the cloud, a uniform subset.
     order = torch.randperm(N, generator=generator, device=xyz.device)
-    idx, count = region_select(xyz, boxes, centre, half, order, K)  # (B,M,K), (B,M)
+    inside = xyz
+    if cfg.roi_floor_cut > 0:  # the floor's points moved far out of every region
+        low = xyz[..., 2] < floor[:, None] + cfg.roi_floor_cut  # (B,N)
+        inside = torch.where(low[..., None], xyz.new_tensor(_FAR), xyz)
+    idx, count = region_select(inside, boxes, centre, half, order, K)  # (B,M,K), (B,M)
     # Fewer than K inside: slot j takes the (j mod count)-th drawn point (repeats).
     rep = torch.arange(K, device=xyz.device)[None, None] % count.clamp(min=1)[..., None]
     idx = idx.gather(-1, rep)  # (B,M,K)
@@ -625,8 +641,8 @@ class VoteNet(nn.Module):
             boxes = refined if T == 1 else fuse_turns(refined.view(M, T, 7), p)
         p = p.mean(-1)
         if self.roi2 is not None:
-            cfg2 = replace(self.cfg, roi_points=self.cfg.roi2_points) if self.cfg.roi2_points \
-                else self.cfg
+            cfg2 = replace(self.cfg, roi_points=self.cfg.roi2_points or self.cfg.roi_points,
+                           roi_floor_cut=self.cfg.roi2_floor_cut)
             feats, count = roi_crop(xyz, floor, boxes[None], cfg2, generator)
             out = self.roi2(feats[0], count[0])
             boxes = roi_apply(boxes, out, self.cfg.roi2_heading_bins)

@@ -124,9 +124,11 @@ def test_roi_region_grows_the_box_by_the_margins() -> None:
     )
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_roi_crop_matches_a_brute_force_reference(seed: int) -> None:
-    cfg = CROP_CFG
+@pytest.mark.parametrize(("seed", "floor_cut"), [(0, 0.0), (1, 0.0), (2, 0.3)])
+def test_roi_crop_matches_a_brute_force_reference(seed: int, floor_cut: float) -> None:
+    """Each slot an inside point (none below floor + roi_floor_cut), drawn without repeats
+    or, with fewer inside, every one of them and then repeats; the count is theirs."""
+    cfg = replace(CROP_CFG, roi_floor_cut=floor_cut)
     K = cfg.roi_points
     xyz, floor, boxes = _random_cloud_and_boxes(seed)
     feats, count = roi_crop(xyz, floor, boxes, cfg, torch.Generator().manual_seed(seed))
@@ -138,6 +140,9 @@ def test_roi_crop_matches_a_brute_force_reference(seed: int) -> None:
         height = (pts[:, 2] - float(floor[b])) / 2.0
         for m in range(M):
             ref_idx, ref_local = _reference_inside(pts, boxes[b, m].double().numpy(), cfg)
+            if floor_cut:
+                above = height[ref_idx] * 2.0 >= floor_cut
+                ref_idx, ref_local = ref_idx[above], ref_local[above]
             n_in = int(count[b, m])
             assert n_in == len(ref_idx), (b, m)
             f = feats[b, m].double().numpy().T  # (K, ROI_IN)
@@ -475,6 +480,7 @@ def test_config_round_trips_the_roi_fields() -> None:
         roi_groups=32,
         roi_group_k=8,
         roi_group_mlp=(16, 24),
+        roi_floor_cut=0.03,
     )
     assert VoteNetConfig.from_dict(cfg.to_dict()) == cfg
     assert VoteNetConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg  # lists
@@ -485,6 +491,8 @@ def test_config_round_trips_the_roi_fields() -> None:
         get_config("cpu", roi=True, roi_score="max")
     with pytest.raises(ValueError, match="roi_turns"):
         get_config("cpu", roi=True, roi_turns=0)
+    with pytest.raises(ValueError, match="roi_floor_cut"):
+        get_config("cpu", roi=True, roi2_floor_cut=-0.1)
     with pytest.raises(ValueError, match="roi2"):
         get_config("cpu", roi2=True)
     two = get_config("cpu", roi=True, roi2=True, roi2_groups=8)
@@ -892,7 +900,8 @@ def _cascade_by_hand(det: Detector, cloud: np.ndarray) -> _ByHand:
     with torch.no_grad():
         feats, count = roi_crop(xyz, fl, boxes[None], det.cfg, g)
         b1 = roi_apply(boxes, det.model.roi(feats[0], count[0]), det.cfg.roi_heading_bins)
-        cfg2 = replace(det.cfg, roi_points=det.cfg.roi2_points or det.cfg.roi_points)
+        cfg2 = replace(det.cfg, roi_points=det.cfg.roi2_points or det.cfg.roi_points,
+                       roi_floor_cut=det.cfg.roi2_floor_cut)
         feats2, count2 = roi_crop(xyz, fl, b1[None], cfg2, g)
         b2 = roi_apply(b1, det.model.roi2(feats2[0], count2[0]), det.cfg.roi2_heading_bins)
         got, _ = det.model.refine(xyz, fl, boxes, torch.ones(len(boxes)),
@@ -960,8 +969,8 @@ def test_a_crops_first_slots_are_the_crop_of_fewer_points() -> None:
 
 def test_resampled_crops_are_k_distinct_points_of_each_crop_or_its_repeats() -> None:
     """RoiTrainConfig.resample: a crop holding at least k distinct points gives k of them,
-    none twice, different from draw to draw; one holding fewer gives its first k slots (its
-    points repeated in order, what roi_crop draws with K = k)."""
+    none twice, different from draw to draw; one holding fewer gives every one of them, then
+    repeats in order (what roi_crop draws with K = k); none, zeros."""
     rng = np.random.default_rng(0)
     held, k = 64, 16
     count = torch.tensor([0, 5, 16, 40, 64, 500])
@@ -970,19 +979,47 @@ def test_resampled_crops_are_k_distinct_points_of_each_crop_or_its_repeats() -> 
         pts = torch.tensor(rng.uniform(-1, 1, (ROI_IN, max(c, 1))), dtype=torch.float32)
         n = min(c, held)
         feats[i] = pts[:, torch.arange(held) % max(n, 1)] if c else 0.0
-    a = resample_crops(feats, count, k, torch.Generator().manual_seed(1))
-    b = resample_crops(feats, count, k, torch.Generator().manual_seed(2))
+    a, ca = resample_crops(feats, count, k, torch.Generator().manual_seed(1))
+    b, _ = resample_crops(feats, count, k, torch.Generator().manual_seed(2))
+    assert torch.equal(ca, count)  # no floor cut: the region's count as it was
     assert a.shape == (len(count), ROI_IN, k)
     for i, c in enumerate(count.tolist()):
         n = min(c, held)
-        if n < k:  # the first k slots, as they are
-            torch.testing.assert_close(a[i], feats[i, :, :k], rtol=0, atol=0)
+        if n == 0:
+            assert torch.all(a[i] == 0)
             continue
         distinct = {tuple(p) for p in feats[i, :, :n].T.tolist()}
         got = [tuple(p) for p in a[i].T.tolist()]
+        if n < k:  # all of them, then repeated in order
+            assert set(got) == distinct
+            torch.testing.assert_close(a[i], a[i][:, torch.arange(k) % n], rtol=0, atol=0)
+            continue
         assert len(set(got)) == k and set(got) <= distinct  # k of its points, none twice
         if n > k:
             assert not torch.equal(a[i], b[i])
+
+
+@pytest.mark.parametrize("floor_cut", [0.0, 0.25])
+def test_resampling_a_crop_that_holds_its_whole_region_is_roi_crop(floor_cut: float) -> None:
+    """resample_crops against ground truth: a crop holding every point of its region (count
+    <= H), redrawn with k points and the floor cut, is exactly roi_crop with K = k and
+    roi_floor_cut on the same draw (the first k drawable points in the cloud's random order,
+    repeated in order where fewer), counts included."""
+    xyz, floor, boxes = _random_cloud_and_boxes(6, n=400)
+    k = 40
+    big = replace(CROP_CFG, roi_points=512)  # more than any region holds
+    feats, count = roi_crop(xyz, floor, boxes, big, torch.Generator().manual_seed(3))
+    assert int(count.max()) <= 512
+    want, want_n = roi_crop(xyz, floor, boxes, replace(big, roi_points=k,
+                                                       roi_floor_cut=floor_cut),
+                            torch.Generator().manual_seed(3))
+    got, got_n = resample_crops(feats.flatten(0, 1), count.flatten(), k, None, floor_cut)
+    torch.testing.assert_close(got, want.flatten(0, 1), rtol=0, atol=1e-6)
+    assert torch.equal(got_n, want_n.flatten())
+    n = want_n.flatten()
+    assert (n >= k).any() and ((n > 0) & (n < k)).any() and (n == 0).any()  # every case
+    if floor_cut:
+        assert (want_n < count).any()  # the cut left points out
 
 
 def test_mirrored_crops_are_the_crops_of_the_mirrored_cloud_and_negate_the_targets() -> None:
@@ -1063,6 +1100,20 @@ def test_a_head_with_heading_bins_trains_on_fewer_points_and_stacks_either_way(
     assert (aug.cfg.roi_heading_bins, aug.cfg.roi_points) == (6, fewer)
     meta = read_checkpoint(tmp_path / "aug" / "best.pt")["meta"]["roi"]["roi_train_config"]
     assert (meta["resample"], meta["mirror_prob"]) == (True, 0.5)
+    # A head whose crops leave the floor out (--floor-cut) keeps its cut first or second in a
+    # cascade, and the cascade is its heads run by hand, each with its own cut.
+    res = robocal("train-roi", *map(str, roi_run.crops), "--checkpoint", str(roi_run.first),
+                  "--out", str(tmp_path / "cut"), "--heading-bins", "6", "--points",
+                  str(fewer), "--groups", "4", "--time-budget", "0.05", "--threads", "1",
+                  "--floor-cut", "0.05")
+    assert res.returncode == 0, res.stderr
+    cut = tmp_path / "cut" / "best.pt"
+    assert load_checkpoint(cut)[0].cfg.roi_floor_cut == 0.05
+    for first, then, cuts in ((cut, roi_run.best, (0.05, 0.0)), (roi_run.best, cut, (0.0, 0.05))):
+        det = Detector.load(export_weights(first, tmp_path / "c.pt", then=then), device="cpu")
+        assert (det.cfg.roi_floor_cut, det.cfg.roi2_floor_cut) == cuts
+        c = _cascade_by_hand(det, Dataset(roi_run.data).sample(0).points)
+        torch.testing.assert_close(c.refined, c.by_hand)
     res = robocal("train-roi", *map(str, roi_run.crops), "--out", str(tmp_path / "y"),
                   "--heading-bins", "1")
     assert res.returncode == 2 and "--heading-bins 1" in res.stderr
