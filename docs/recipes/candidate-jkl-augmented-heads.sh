@@ -23,7 +23,7 @@ export GLIBC_TUNABLES=glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=3355443
 W=${1:?WORK_DIR}
 C=$W/crops-h F=$W/v5-first-stage.pt V3=$W/v3-head-on-v5.pt V7=model/weights/husky_iiwa.pt  # version 7, shipped
 [ -f $F ] && [ -f $V3 ] || { echo "run docs/recipes/candidate-i-heading-bins.sh $W first"; exit 2; }
-head() {  # NAME POINTS EXTRA...
+train_head() {  # NAME POINTS EXTRA...
   local n=$1 k=$2
   shift 2
   robocal train-roi $C --checkpoint $F --out $W/run_$n --groups 64 --heading-bins 12 \
@@ -31,10 +31,10 @@ head() {  # NAME POINTS EXTRA...
   robocal export $W/run_$n/best.pt $W/$n-cascade.pt --then $V3
   robocal export $W/$n-cascade.pt $W/$n.pt --roi-heading-score 1
 }
-head j 512 &
-head k 1024
+train_head j 512 &
+train_head k 1024
 wait
-head l 512 --floor-cut 0.05
+train_head l 512 --floor-cut 0.05
 
 # Selection on training-split sets only (composites of the training split's real frames,
 # seed 17200, and synthetic frames, seed 17201; see candidate I's recipe), each with
