@@ -205,10 +205,11 @@ class RoiTrainConfig:
     # order), so one set of dense crops trains heads of any smaller K.
     points: int = 0
     # Each step draws a crop's ``points`` slots at random among the distinct points it holds
-    # (a crop holding fewer than ``points`` keeps its first slots, the repeats inference
-    # draws): a random K-subset of a random 2048-subset is a random K-subset, so each epoch
-    # sees new draws of the same crops. Off: the first ``points`` slots every step (the
-    # sixth version's head). Validation always reads the first slots.
+    # (a crop holding fewer than ``points``: all of them in a new random order, then repeated
+    # in that order, as inference repeats them): a random K-subset of a random 2048-subset is
+    # a random K-subset, so each epoch sees new draws of the same crops (resample_crops). Off:
+    # the first ``points`` slots every step (the sixth version's head). Validation always
+    # reads the first slots.
     resample: bool = False
     # Share of each batch's crops mirrored left to right in the proposal's frame (y -> -y,
     # the truth's offset y and heading correction negated). The base is symmetric about its
