@@ -131,7 +131,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
 # points each head's crop draws (a PointNet pools over any number of them; stacking keeps each
 # head's own, roi_points the first's and roi2_points the second's), and how much the first
 # head's heading certainty weighs in the score.
-INFERENCE_FIELDS = ("roi_turns", "roi_points", "roi2_points", "roi_heading_score")
+INFERENCE_FIELDS = ("roi_turns", "roi_points", "roi2_points", "roi_heading_score",
+                    "roi_draws", "roi_mirror")
 
 
 # Config fields a head stacked after another (``then``) may differ in: its own shape, and how
@@ -139,7 +140,8 @@ INFERENCE_FIELDS = ("roi_turns", "roi_points", "roi2_points", "roi_heading_score
 # the first's proposals and score mode). Every other field, the profile and every first-stage
 # tensor must be the same: the crop, the floor, the points the head was trained on.
 _OWN_HEAD_FIELDS = ("roi_groups", "roi_proposals", "roi_score", "roi_turns", "roi_iters",
-                    "roi_points", "roi_heading_bins", "roi_heading_score", "roi_floor_cut")
+                    "roi_points", "roi_heading_bins", "roi_heading_score", "roi_floor_cut",
+                    "roi_draws", "roi_mirror")
 
 
 # Meta a second stage brings with it: what --heads-from copies and --no-heads drops.

@@ -148,6 +148,15 @@ class VoteNetConfig:
     # (roi_train.CropConfig.any_yaw_prob) then corrects a proposal that is 90 degrees off
     # from the hypotheses that are nearly right. 1: version 3's single crop.
     roi_turns: int = 1
+    # Views of each crop the first head judges, its outputs averaged (test-time
+    # augmentation): roi_draws draws of the crop's points (each a new random subset of the
+    # region's points, as ``train-roi --resample-points`` trains on), each also mirrored
+    # through the box's x-z plane with roi_mirror (husky_iiwa is x-z symmetric, and
+    # ``--mirror`` trains on such crops). One view's heading posterior is noisy where the
+    # crop barely shows front from back; the mean of several is less so. 1 and False: one
+    # view, as versions 3 to 7 (``fuse_views``).
+    roi_draws: int = 1
+    roi_mirror: bool = False
 
     def __post_init__(self) -> None:
         n = len(self.sa_npoint)
@@ -160,6 +169,8 @@ class VoteNetConfig:
             raise ValueError(f"roi_iters must be >= 1, got {self.roi_iters}")
         if self.roi_turns < 1:
             raise ValueError(f"roi_turns must be >= 1, got {self.roi_turns}")
+        if self.roi_draws < 1:
+            raise ValueError(f"roi_draws must be >= 1, got {self.roi_draws}")
         if self.roi_groups < 0 or self.roi_group_k < 1 or not self.roi_group_mlp:
             raise ValueError(f"roi_groups must be >= 0, roi_group_k >= 1 and roi_group_mlp "
                              f"non-empty, got {self.roi_groups}, {self.roi_group_k}, "
@@ -527,6 +538,40 @@ def heading_certainty(roi_out: torch.Tensor, heading_bins: int) -> torch.Tensor:
     return (prob * near).sum(-1)
 
 
+def mirror_out(roi_out: torch.Tensor, heading_bins: int = 0) -> torch.Tensor:
+    """(R,4+2) or (R,4+2H) RoiHead outputs on crops mirrored through the box's x-z plane
+    (y negated) -> the outputs they stand for on the crops themselves: the offset's y and the
+    correction d change sign (bin i of d, centred on 2 pi i / H, becomes bin -i mod H, its
+    residual negated)."""
+    out = roi_out.clone()
+    out[:, 2] = -roi_out[:, 2]
+    if not heading_bins:
+        out[:, 5] = -roi_out[:, 5]
+        return out
+    H = heading_bins
+    idx = torch.remainder(-torch.arange(H, device=roi_out.device), H)
+    out[:, 4:4 + H] = roi_out[:, 4:4 + H][:, idx]
+    out[:, 4 + H:4 + 2 * H] = -roi_out[:, 4 + H:4 + 2 * H][:, idx]
+    return out
+
+
+def fuse_views(views: torch.Tensor, heading_bins: int = 0) -> torch.Tensor:
+    """(V,R,4+2) or (V,R,4+2H) RoiHead outputs of V views of the same R crops (each already
+    as on the crop itself, ``mirror_out``) -> (R,...) one output that stands for their mean:
+    the logit of the mean probability, the mean offset, and for the heading the mean vector
+    or the log of the mean bin probabilities with the mean residual in each bin. One view:
+    itself."""
+    if len(views) == 1:
+        return views[0]
+    p = torch.sigmoid(views[..., 0]).mean(0).clamp(1e-7, 1 - 1e-7)
+    out = views.mean(0)
+    out[:, 0] = torch.log(p) - torch.log1p(-p)
+    if heading_bins:
+        H = heading_bins
+        out[:, 4:4 + H] = views[..., 4:4 + H].softmax(-1).mean(0).clamp_min(1e-12).log()
+    return out
+
+
 def roi_apply(boxes: torch.Tensor, roi_out: torch.Tensor, heading_bins: int = 0
               ) -> torch.Tensor:
     """(R,7) proposals, (R,4+2) or (R,4+2H) RoiHead outputs -> (R,7) refined boxes (size
@@ -631,8 +676,7 @@ class VoteNet(nn.Module):
         M, T = len(boxes), self.cfg.roi_turns
         for _ in range(self.cfg.roi_iters):
             hyp = turned(boxes, T)  # (M*T,7)
-            feats, count = roi_crop(xyz, floor, hyp[None], self.cfg, generator)
-            out = self.roi(feats[0], count[0])
+            out = self._first_head(xyz, floor, hyp, generator)
             p = torch.sigmoid(out[:, 0]).view(M, T)
             if self.cfg.roi_heading_score:
                 q = heading_certainty(out, self.cfg.roi_heading_bins).view(M, T)
@@ -648,6 +692,29 @@ class VoteNet(nn.Module):
             boxes = roi_apply(boxes, out, self.cfg.roi2_heading_bins)
             p = p * torch.sigmoid(out[:, 0])
         return boxes, p * scores if self.cfg.roi_score == "product" else p
+
+    def _first_head(self, xyz: torch.Tensor, floor: torch.Tensor, boxes: torch.Tensor,
+                    generator: torch.Generator | None) -> torch.Tensor:
+        """(1,N,3), (1,), (R,7) -> (R,...) the first head's output on each box's crop, over
+        cfg.roi_draws draws of its points (and their mirrors with cfg.roi_mirror), fused
+        (``fuse_views``); all views in one batch."""
+        cfg = self.cfg
+        feats, counts = [], []
+        for _ in range(cfg.roi_draws):  # each draw a new permutation of the same generator
+            f, c = roi_crop(xyz, floor, boxes[None], cfg, generator)
+            feats.append(f[0])
+            counts.append(c[0])
+            if cfg.roi_mirror:
+                m = f[0].clone()
+                m[:, 1] = -m[:, 1]
+                feats.append(m)
+                counts.append(c[0])
+        R = len(boxes)
+        out = self.roi(torch.cat(feats), torch.cat(counts)).view(len(feats), R, -1)
+        if cfg.roi_mirror:
+            H = cfg.roi_heading_bins
+            out = torch.stack([mirror_out(o, H) if v % 2 else o for v, o in enumerate(out)])
+        return fuse_views(out, cfg.roi_heading_bins)
 
     @torch.no_grad()
     def decode(self, out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -657,6 +657,12 @@ def export(
     roi_heading_score: Annotated[float | None, typer.Option(
         min=0.0, help="The score times the first head's heading certainty to this power "
                       "(a heading-bins head only; 0: not at all).")] = None,
+    roi_draws: Annotated[int | None, typer.Option(
+        min=1, help="Draws of each crop's points the first head judges, its outputs "
+                    "averaged (default: the checkpoint's; 1 through version 7).")] = None,
+    roi_mirror: Annotated[bool | None, typer.Option(
+        "--roi-mirror/--no-roi-mirror", help="Also judge each draw mirrored through the "
+        "box's x-z plane (default: the checkpoint's; off through version 7).")] = None,
     then: Annotated[Path | None, typer.Option(
         help="A checkpoint on the same first stage whose head runs after this one's, once, "
              "on its boxes (a cascade: version 4 is v4's head, then version 3's).")] = None,
@@ -672,7 +678,9 @@ def export(
 
     inference = {k: v for k, v in (("roi_turns", roi_turns), ("roi_points", roi_points),
                                    ("roi2_points", roi2_points),
-                                   ("roi_heading_score", roi_heading_score)) if v is not None}
+                                   ("roi_heading_score", roi_heading_score),
+                                   ("roi_draws", roi_draws), ("roi_mirror", roi_mirror))
+                 if v is not None}
     path = export_weights(checkpoint, out, inference, then=then, heads_from=heads_from,
                           no_heads=no_heads)
     typer.echo(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")

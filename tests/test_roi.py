@@ -41,9 +41,12 @@ from robocal.model.votenet import (
     VoteNetConfig,
     angle_to_bin,
     fuse_turns,
+    fuse_views,
     get_config,
     heading_certainty,
+    mirror_out,
     roi_apply,
+    roi_correction,
     roi_crop,
     roi_loss,
     roi_region,
@@ -696,6 +699,93 @@ def test_refine_with_turns_is_the_fused_head_on_turned_crops() -> None:
     assert got[0].shape == (5, 7) and torch.all(got[0][:, 6].abs() <= math.pi + 1e-6)
 
 
+@pytest.mark.parametrize("bins", [0, 12])
+def test_mirror_out_is_the_mirrored_views_box_reflected_back(bins: int) -> None:
+    """mirror_out against geometry: a head's output on a crop mirrored through the proposal's
+    x-z plane gives a box for the mirrored world; reflecting that box back through the plane
+    (centre by the matrix, yaw 2 yaw_b - yaw) is what the mapped output gives on the
+    proposal itself. Mirroring twice is the identity."""
+    g = torch.Generator().manual_seed(4)
+    R = 9
+    boxes = torch.cat([torch.rand(R, 3, generator=g) * 4 - 2, 0.5 + torch.rand(R, 3, generator=g),
+                       (torch.rand(R, 1, generator=g) * 2 - 1) * math.pi], dim=1).double()
+    out = torch.randn(R, 4 + (2 * bins if bins else 2), generator=g).double()
+    in_mirror = roi_apply(boxes, out, bins)  # the box the mirrored view sees
+    got = roi_apply(boxes, mirror_out(out, bins), bins)
+    for b, m, w in zip(boxes, in_mirror, got, strict=True):
+        c, s = math.cos(float(b[6])), math.sin(float(b[6]))
+        rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+        refl = rot @ torch.diag(torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64)) @ rot.T
+        torch.testing.assert_close(w[:3], refl @ (m[:3] - b[:3]) + b[:3])
+        torch.testing.assert_close(w[3:6], b[3:6])
+        assert abs(_wrap(float(w[6]) - (2 * float(b[6]) - float(m[6])))) < 1e-6  # bins: float32
+    torch.testing.assert_close(mirror_out(mirror_out(out, bins), bins), out)
+
+
+@pytest.mark.parametrize("bins", [0, 12])
+def test_fuse_views_is_the_mean_of_the_views(bins: int) -> None:
+    """fuse_views against a brute force, crop by crop: the mean probability, the mean offset,
+    and the heading of the mean vector, or the argmax bin of the mean bin probabilities with
+    that bin's mean residual; its heading certainty is the mean posterior's. One view: itself."""
+    g = torch.Generator().manual_seed(5)
+    V, R = 4, 7
+    views = torch.randn(V, R, 4 + (2 * bins if bins else 2), generator=g).double()
+    fused = fuse_views(views, bins)
+    for r in range(R):
+        v = views[:, r].numpy()
+        p = (1 / (1 + np.exp(-v[:, 0]))).mean()
+        assert abs(float(torch.sigmoid(fused[r, 0])) - p) < 1e-9
+        np.testing.assert_allclose(fused[r, 1:4].numpy(), v[:, 1:4].mean(0))
+        if bins:
+            e = np.exp(v[:, 4:4 + bins] - v[:, 4:4 + bins].max(1, keepdims=True))
+            prob = (e / e.sum(1, keepdims=True)).mean(0)
+            k = int(np.argmax(prob))
+            want = k * 2 * math.pi / bins + v[:, 4 + bins + k].mean() * math.pi / bins
+            gap = np.minimum(np.abs(np.arange(bins) - k), bins - np.abs(np.arange(bins) - k))
+            near = prob[gap * (2 * math.pi / bins) < math.pi / 2 - 1e-6].sum()
+            assert abs(float(heading_certainty(fused[r:r + 1], bins)) - near) < 1e-9
+        else:
+            want = math.atan2(v[:, 5].mean(), v[:, 4].mean())
+        got = float(roi_correction(fused[r:r + 1], bins))
+        assert abs(_wrap(got - want)) < 1e-6
+    assert torch.equal(fuse_views(views[:1], bins), views[0])
+
+
+def test_refine_with_draws_and_mirrors_fuses_the_heads_views() -> None:
+    """roi_draws 3 with roi_mirror: the first head runs on three draws of each crop (one
+    generator, drawn in turn) and on each one's mirror (y negated, mapped back by
+    mirror_out); its boxes and score are those of the fused output, as by hand."""
+    torch.manual_seed(3)
+    cfg = replace(SMALL_HEAD, roi_heading_bins=6, roi_draws=3, roi_mirror=True,
+                  roi_heading_score=1.0)
+    model = VoteNet(cfg).eval()
+    xyz, floor, boxes, scores = _refine_inputs(3)
+    got = model.refine(xyz, floor, boxes, scores, torch.Generator().manual_seed(8))
+    with torch.no_grad():
+        gen = torch.Generator().manual_seed(8)
+        views = []
+        for _ in range(3):
+            feats, count = roi_crop(xyz, floor, boxes[None], cfg, gen)
+            views.append(model.roi(feats[0], count[0]))
+            m = feats[0].clone()
+            m[:, 1] = -m[:, 1]
+            views.append(mirror_out(model.roi(m, count[0]), 6))
+        out = fuse_views(torch.stack(views), 6)
+        want = roi_apply(boxes, out, 6)
+        p = torch.sigmoid(out[:, 0]) * heading_certainty(out, 6)
+    torch.testing.assert_close(got[0], want)
+    torch.testing.assert_close(got[1], p * scores)
+    # One view and no mirror: the single-crop path.
+    one = VoteNet(replace(cfg, roi_draws=1, roi_mirror=False)).eval()
+    one.load_state_dict(model.state_dict())
+    b1, _ = one.refine(xyz, floor, boxes, scores, torch.Generator().manual_seed(8))
+    with torch.no_grad():
+        feats, count = roi_crop(xyz, floor, boxes[None], cfg, torch.Generator().manual_seed(8))
+        assert torch.equal(b1, roi_apply(boxes, model.roi(feats[0], count[0]), 6))
+    with pytest.raises(ValueError, match="roi_draws"):
+        get_config("cpu", roi=True, roi_draws=0)
+
+
 def test_refine_with_a_second_head_refines_the_first_heads_boxes() -> None:
     """roi2: after the first head, a crop around its boxes, the second head's correction, and
     the score times the second head's probability; the draws continue one generator."""
@@ -872,6 +962,14 @@ def test_export_sets_the_heading_hypotheses_and_refuses_what_it_cannot(
     assert {**ckpt["config"], "roi_turns": 1} == base["config"]  # nothing else changed
     for k, v in base["model"].items():
         assert torch.equal(ckpt["model"][k], v), k
+    # --roi-draws / --roi-mirror: the first head's views, nothing else.
+    res = robocal("export", str(roi_run.best), str(tmp_path / "v.pt"), "--roi-draws", "3",
+                  "--roi-mirror")
+    assert res.returncode == 0, res.stderr
+    model, ckpt = load_checkpoint(tmp_path / "v.pt")
+    assert (model.cfg.roi_draws, model.cfg.roi_mirror) == (3, True)
+    assert {**ckpt["config"], "roi_draws": 1, "roi_mirror": False} == \
+        {**base["config"], "roi_draws": 1, "roi_mirror": False}
     # A first stage alone has no hypotheses to set; nothing is written.
     assert_usage_error(robocal("export", str(roi_run.first), str(tmp_path / "x.pt"),
                                "--roi-turns", "4"), "no second stage")
