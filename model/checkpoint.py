@@ -172,6 +172,10 @@ def _stack_head(ckpt: dict[str, Any], path: str | Path, then: str | Path) -> Non
     if b.roi_turns != 1 or b.roi_iters != 1:
         raise UsageError(f"{then}: roi_turns {b.roi_turns}, roi_iters {b.roi_iters}; a second "
                          "head runs once on one hypothesis (export it with --roi-turns 1)")
+    if b.roi_draws != 1 or b.roi_mirror:
+        raise UsageError(f"{then}: roi_draws {b.roi_draws}, roi_mirror {b.roi_mirror}; a second "
+                         "head runs once on one view (export it with --roi-draws 1 "
+                         "--no-roi-mirror)")
     da, db = a.to_dict(), b.to_dict()
     diff = [k for k in da if k not in _OWN_HEAD_FIELDS and da[k] != db.get(k)]
     if ckpt.get("profile") != other.get("profile"):

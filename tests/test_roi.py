@@ -1277,6 +1277,9 @@ def test_export_then_stacks_a_head_on_the_same_first_stage(
     export_weights(roi_run.best, tmp_path / "t4.pt", {"roi_turns": 4})
     with pytest.raises(UsageError, match="runs once on one hypothesis"):
         export_weights(grouped, tmp_path / "x.pt", then=tmp_path / "t4.pt")
+    export_weights(roi_run.best, tmp_path / "v2.pt", {"roi_draws": 2, "roi_mirror": True})
+    with pytest.raises(UsageError, match="runs once on one view"):
+        export_weights(grouped, tmp_path / "x.pt", then=tmp_path / "v2.pt")
     floor = read_checkpoint(roi_run.best)
     floor["config"]["floor_percentile"] = 5.0  # its crops' heights from another floor
     torch.save(floor, tmp_path / "floor.pt")
