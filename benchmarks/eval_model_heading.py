@@ -6,12 +6,14 @@ choice between each detection's heading and its turn-round, applied to the detec
 
 The datasets are pooled (one AP). For each frame the detector runs; each of its best ``--top``
 detections scoring ``--min-score`` or more is fitted by ``PoseFitter.fit`` (model/refine.py:
-the rigid model's visible surface, z-buffered, registered from the detection's heading and from
-its turn-round, the better explained kept, the arm's mount breaking near-ties), joints not
-sent, as the held-out evaluations run it. The detector's box is then kept as it is, or turned
-round where the fit chose the turn-round (``fit.flipped``): nothing else of the fit is used,
-so the difference is the model's heading decision alone, before any refinement. AP@0.5 and
-heading flips (the best detection more than 90 degrees off) for both, and the fit's time.
+the rigid model's visible surface, z-buffered, registered from the detection's heading and,
+unless that explains the surface and something stands above the arm's mount, from its
+turn-round too, the better explained kept, the arm's mount breaking near-ties), joints not
+sent, with the profile's box, as the held-out evaluations run it. The detector's box is then
+kept as it is, or turned round where the fit chose the turn-round (``fit.flipped``): nothing
+else of the fit is used, so the difference is the model's heading decision alone, before
+any refinement. AP@0.5 and heading flips (the best detection more than 90 degrees off) for
+both, and the fit's time.
 """
 
 from __future__ import annotations
@@ -41,7 +43,9 @@ def main() -> None:
     args = ap.parse_args()
 
     det = Detector.load(args.checkpoint, device="cpu")
-    fitter = PoseFitter(load_robot_model(det.profile), FitConfig(starts=2))
+    prof = det.profile
+    fitter = PoseFitter(load_robot_model(prof), FitConfig(starts=2), box_min=prof.box_min,
+                        box_max=prof.box_max)
     plain, turned, fit_ms, flipped = [], [], [], 0
     for _, sample, dets, res in scored_frames(det, args.data, 100, None):
         boxes = res.boxes.copy()

@@ -130,7 +130,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
 # them (chosen on validation after training): the second stage's heading hypotheses, and the
 # points each head's crop draws (a PointNet pools over any number of them; stacking keeps each
 # head's own, roi_points the first's and roi2_points the second's), and how much the first
-# head's heading certainty weighs in the score.
+# head's heading certainty weighs in the score, and the views of each crop the first head
+# averages (roi_draws, roi_mirror).
 INFERENCE_FIELDS = ("roi_turns", "roi_points", "roi2_points", "roi_heading_score",
                     "roi_draws", "roi_mirror")
 
@@ -156,7 +157,7 @@ def _first_stage(state: dict[str, Any]) -> dict[str, Any]:
 def _stack_head(ckpt: dict[str, Any], path: str | Path, then: str | Path) -> None:
     """Put ``then``'s head after ``ckpt``'s as its second head (cfg.roi2), in place. Both must
     be second stages on the same first stage with the same settings (_OWN_HEAD_FIELDS apart),
-    neither with a second head yet, and ``then`` not run with hypotheses or passes the
+    neither with a second head yet, and ``then`` not run with hypotheses, passes or views the
     cascade would drop."""
     if Path(then).resolve() == Path(path).resolve():
         raise UsageError(f"--then {then}: the same checkpoint; its head would run twice")

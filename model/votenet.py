@@ -151,10 +151,11 @@ class VoteNetConfig:
     # Views of each crop the first head judges, its outputs averaged (test-time
     # augmentation): roi_draws draws of the crop's points (each a new random subset of the
     # region's points, as ``train-roi --resample-points`` trains on), each also mirrored
-    # through the box's x-z plane with roi_mirror (husky_iiwa is x-z symmetric, and
-    # ``--mirror`` trains on such crops). One view's heading posterior is noisy where the
-    # crop barely shows front from back; the mean of several is less so. 1 and False: one
-    # view, as versions 3 to 7 (``fuse_views``).
+    # through the box's x-z plane with roi_mirror (husky_iiwa's base is x-z symmetric and
+    # its arm's mirrored pose is one it can take, so a mirrored crop shows the same robot;
+    # ``--mirror`` trains on such crops; not for a robot that is not). One view's heading
+    # posterior is noisy where the crop barely shows front from back; the mean of several
+    # is less so. 1 and False: one view, as versions 3 to 7 (``fuse_views``).
     roi_draws: int = 1
     roi_mirror: bool = False
 
@@ -695,8 +696,8 @@ class VoteNet(nn.Module):
 
     def _first_head(self, xyz: torch.Tensor, floor: torch.Tensor, boxes: torch.Tensor,
                     generator: torch.Generator | None) -> torch.Tensor:
-        """(1,N,3), (1,), (R,7) -> (R,...) the first head's output on each box's crop, over
-        cfg.roi_draws draws of its points (and their mirrors with cfg.roi_mirror), fused
+        """(1,N,3), (1,), (R,7) -> (R,4+2) or (R,4+2H) the first head's output on each box's
+        crop, over cfg.roi_draws draws of its points (and their mirrors with cfg.roi_mirror), fused
         (``fuse_views``); all views in one batch."""
         cfg = self.cfg
         feats, counts = [], []

@@ -970,6 +970,8 @@ def test_export_sets_the_heading_hypotheses_and_refuses_what_it_cannot(
     assert (model.cfg.roi_draws, model.cfg.roi_mirror) == (3, True)
     assert {**ckpt["config"], "roi_draws": 1, "roi_mirror": False} == \
         {**base["config"], "roi_draws": 1, "roi_mirror": False}
+    for k, v in base["model"].items():
+        assert torch.equal(ckpt["model"][k], v), k
     # A first stage alone has no hypotheses to set; nothing is written.
     assert_usage_error(robocal("export", str(roi_run.first), str(tmp_path / "x.pt"),
                                "--roi-turns", "4"), "no second stage")
@@ -1277,9 +1279,10 @@ def test_export_then_stacks_a_head_on_the_same_first_stage(
     export_weights(roi_run.best, tmp_path / "t4.pt", {"roi_turns": 4})
     with pytest.raises(UsageError, match="runs once on one hypothesis"):
         export_weights(grouped, tmp_path / "x.pt", then=tmp_path / "t4.pt")
-    export_weights(roi_run.best, tmp_path / "v2.pt", {"roi_draws": 2, "roi_mirror": True})
-    with pytest.raises(UsageError, match="runs once on one view"):
-        export_weights(grouped, tmp_path / "x.pt", then=tmp_path / "v2.pt")
+    for views in ({"roi_draws": 2}, {"roi_mirror": True}):
+        export_weights(roi_run.best, tmp_path / "v2.pt", views)
+        with pytest.raises(UsageError, match="runs once on one view"):
+            export_weights(grouped, tmp_path / "x.pt", then=tmp_path / "v2.pt")
     floor = read_checkpoint(roi_run.best)
     floor["config"]["floor_percentile"] = 5.0  # its crops' heights from another floor
     torch.save(floor, tmp_path / "floor.pt")

@@ -28,8 +28,9 @@ train_head() {  # NAME CUT
   robocal export $W/$1.pt $W/$1-v.pt --roi-draws 2 --roi-mirror
 }
 train_head p15 0.15 &
+p15=$!
 train_head p30 0.30
-wait
+wait $p15  # a failure in the background run fails the recipe (a bare wait returns 0)
 
 # Selection on the training-split sets (composites seed 17200, synthetic 17201; candidate
 # I's recipe makes them): AP@0.5 and flips of each (robocal.model.evaluate.compute_metrics).
