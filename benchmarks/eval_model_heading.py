@@ -27,10 +27,31 @@ import numpy as np
 
 from robocal.geometry.transforms import wrap_angle
 from robocal.model.dataset import write_atomic
-from robocal.model.detector import Detector
+from robocal.model.detector import Detection, Detector
 from robocal.model.evaluate import FrameResult, compute_metrics, json_safe, scored_frames
 from robocal.model.refine import FitConfig, PoseFitter
 from robocal.model.robot_model import load_robot_model
+
+
+def with_model_heading(fitter: PoseFitter, points: np.ndarray, dets: list[Detection],
+                       res: FrameResult, top: int, min_score: float
+                       ) -> tuple[FrameResult, list[float], int]:
+    """One frame's detector result with each of its best ``top`` detections (score >=
+    ``min_score``) turned round where the refiner's fit on ``points`` (N,3, upright) chose
+    the turn-round -> that result, the fits' times (ms) and how many were turned round."""
+    boxes = res.boxes.copy()
+    fit_ms, flipped = [], 0
+    for i, d in enumerate(dets[:top]):
+        if d.score < min_score:
+            break
+        t0 = time.perf_counter()
+        fit = fitter.fit(points, d.T_upright_base, None)
+        fit_ms.append(1000 * (time.perf_counter() - t0))
+        if fit.flipped:
+            boxes[i, 6] = wrap_angle(boxes[i, 6] + np.pi)
+            flipped += 1
+    return (FrameResult(boxes=boxes, scores=res.scores, gt=res.gt, gt_hard=res.gt_hard),
+            fit_ms, flipped)
 
 
 def main() -> None:
@@ -48,19 +69,12 @@ def main() -> None:
                         box_max=prof.box_max)
     plain, turned, fit_ms, flipped = [], [], [], 0
     for _, sample, dets, res in scored_frames(det, args.data, 100, None):
-        boxes = res.boxes.copy()
-        for i, d in enumerate(dets[: args.top]):
-            if d.score < args.min_score:
-                break
-            t0 = time.perf_counter()
-            fit = fitter.fit(sample.points, d.T_upright_base, None)
-            fit_ms.append(1000 * (time.perf_counter() - t0))
-            if fit.flipped:
-                boxes[i, 6] = wrap_angle(boxes[i, 6] + np.pi)
-                flipped += 1
+        frame, ms, n = with_model_heading(fitter, sample.points, dets, res, args.top,
+                                          args.min_score)
         plain.append(res)
-        turned.append(FrameResult(boxes=boxes, scores=res.scores, gt=res.gt,
-                                  gt_hard=res.gt_hard))
+        turned.append(frame)
+        fit_ms += ms
+        flipped += n
     out = {"checkpoint": str(args.checkpoint or "shipped"), "data": [str(d) for d in args.data],
            "fits": len(fit_ms), "turned_round": flipped,
            "fit_ms_median": float(np.median(fit_ms)) if fit_ms else None}

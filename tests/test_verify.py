@@ -346,3 +346,39 @@ def test_the_server_verifies_with_its_occluder_setting() -> None:
                                keep_freed_memory=False), Metrics())
         svc._load_model()
         assert svc.fitter.cfg.occluders_hide is hide
+
+
+def test_eval_model_heading_turns_round_only_the_boxes_the_fit_turned(
+        arm_moving: Dataset, profile) -> None:
+    """benchmarks/eval_model_heading.py on clean frames: a detection at the truth keeps its
+    box; one turned round (180 degrees about the base) comes back by exactly pi, its box
+    otherwise untouched; nothing else of the fit reaches the boxes."""
+    import importlib.util
+
+    from robocal.geometry.boxes import box_from_T
+    from robocal.model.detector import Detection
+    from robocal.model.evaluate import FrameResult
+
+    spec = importlib.util.spec_from_file_location(
+        "eval_model_heading", Path(__file__).parents[1] / "benchmarks" / "eval_model_heading.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    fitter = PoseFitter(load_robot_model(profile), FitConfig(starts=2), box_min=profile.box_min,
+                        box_max=profile.box_max)
+    for fid in arm_moving.ids[:3]:
+        pts, T_true, _ = truth_upright(arm_moving, fid)
+        T_back = T_true @ make_T(rot_z(np.pi), [0.0, 0.0, 0.0])
+        dets = [Detection(score=s, box=box_from_T(T, profile.box_center_base, profile.box_size),
+                          T_upright_base=T) for s, T in ((0.9, T_true), (0.8, T_back))]
+        res = FrameResult(boxes=np.stack([d.box for d in dets]), scores=np.array([0.9, 0.8]),
+                          gt=dets[0].box[None], gt_hard=np.zeros(1, bool))
+        got, ms, turned = bench.with_model_heading(fitter, pts, dets, res, top=8, min_score=0.5)
+        assert turned == 1 and len(ms) == 2, fid
+        np.testing.assert_array_equal(got.boxes[0], res.boxes[0])
+        np.testing.assert_array_equal(got.boxes[1, :6], res.boxes[1, :6])
+        assert abs(wrap_angle(got.boxes[1, 6] - res.boxes[1, 6] - np.pi)) < 1e-12
+        assert abs(wrap_angle(got.boxes[1, 6] - res.boxes[0, 6])) < 1e-9
+        # Below min_score: not fitted, not touched.
+        got, ms, turned = bench.with_model_heading(fitter, pts, dets, res, top=8, min_score=0.85)
+        assert (turned, len(ms)) == (0, 1)
+        np.testing.assert_array_equal(got.boxes, res.boxes)
