@@ -30,7 +30,6 @@ from robocal.geometry.transforms import inv_T, make_T, rot_z, wrap_angle, yaw_of
 from robocal.model.dataset import Dataset
 from robocal.model.detector import Detector
 from robocal.model.refine import PoseFitter, _Nearest
-from robocal.model.robot_model import load_robot_model
 
 
 def to_4dof(T: np.ndarray) -> np.ndarray:
@@ -47,7 +46,7 @@ def main() -> None:
 
     det = Detector.load()
     prof = det.profile
-    fitter = PoseFitter(load_robot_model(prof), box_min=prof.box_min, box_max=prof.box_max)
+    fitter = PoseFitter.for_profile(prof)
     P, N = fitter._rigid
     cfg = fitter.cfg
     ds = Dataset(args.data)

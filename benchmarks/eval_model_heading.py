@@ -30,7 +30,6 @@ from robocal.model.dataset import write_atomic
 from robocal.model.detector import Detection, Detector
 from robocal.model.evaluate import FrameResult, compute_metrics, json_safe, scored_frames
 from robocal.model.refine import FitConfig, PoseFitter
-from robocal.model.robot_model import load_robot_model
 
 
 def with_model_heading(fitter: PoseFitter, points: np.ndarray, dets: list[Detection],
@@ -64,9 +63,7 @@ def main() -> None:
     args = ap.parse_args()
 
     det = Detector.load(args.checkpoint, device="cpu")
-    prof = det.profile
-    fitter = PoseFitter(load_robot_model(prof), FitConfig(starts=2), box_min=prof.box_min,
-                        box_max=prof.box_max)
+    fitter = PoseFitter.for_profile(det.profile, FitConfig(starts=2))
     plain, turned, fit_ms, flipped = [], [], [], 0
     for _, sample, dets, res in scored_frames(det, args.data, 100, None):
         frame, ms, n = with_model_heading(fitter, sample.points, dets, res, args.top,

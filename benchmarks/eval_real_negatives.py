@@ -25,7 +25,6 @@ from robocal.geometry.transforms import inv_T, transform_points
 from robocal.geometry.upright import T_world_upright
 from robocal.model.detector import Detector
 from robocal.model.refine import PoseFitter
-from robocal.model.robot_model import load_robot_model
 
 SETS = {  # file: (key of camera-to-gravity-frame poses, that frame's up)
     "tum_fr1_xyz.npz": "cam2world",
@@ -43,7 +42,7 @@ def main() -> None:
     args = ap.parse_args()
     det = Detector.load(args.checkpoint)
     prof = det.profile
-    fitter = PoseFitter(load_robot_model(prof), box_min=prof.box_min, box_max=prof.box_max)
+    fitter = PoseFitter.for_profile(prof)
     out: dict[str, dict] = {}
     for name, key in SETS.items():
         z = np.load(args.real / name)

@@ -338,11 +338,10 @@ def evaluate_fit(data: DataRoots, checkpoint: str | Path | None = None, device: 
     """
     from robocal.model.detector import Detector
     from robocal.model.refine import PoseFitter
-    from robocal.model.robot_model import load_robot_model
 
     det = Detector.load(checkpoint, device=device)
     prof = det.profile
-    fitter = PoseFitter(load_robot_model(prof), box_min=prof.box_min, box_max=prof.box_max)
+    fitter = PoseFitter.for_profile(prof)
     raw, ver, fit_ms = [], [], []
     fp_verified = 0
     for label, sample, dets, res in scored_frames(det, data, min_points, limit, progress):

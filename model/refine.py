@@ -1,6 +1,6 @@
 """Refine a detection to the robot's surface, and verify that the robot is what was seen.
 
-    fitter = PoseFitter(load_robot_model(profile))
+    fitter = PoseFitter.for_profile(profile)
     fit = fitter.fit(cloud_upright, det.T_upright_base, joints=None)
     fit.T_upright_base, fit.cov, fit.verified, fit.rmse_m, fit.inlier_frac, fit.coverage
 
@@ -35,7 +35,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from robocal.geometry.transforms import make_T, rot_z, transform_points, wrap_angle, yaw_of
-from robocal.model.robot_model import Joint, RobotModel, voxel_first
+from robocal.model.profiles import RobotProfile
+from robocal.model.robot_model import Joint, RobotModel, load_robot_model, voxel_first
 
 
 @dataclass(frozen=True)
@@ -257,6 +258,13 @@ class PoseFitter:
         # same for every joints, so once here.
         self._arm_mask = np.concatenate([np.full(len(p), m) for p, m in
                                          zip(model.link_points, moving, strict=True) if len(p)])
+
+    @classmethod
+    def for_profile(cls, profile: RobotProfile, cfg: FitConfig | None = None) -> PoseFitter:
+        """The fitter of a profile's robot: its (cached) model, and its label box as the box
+        the robot stands in (what the server and every evaluation use)."""
+        return cls(load_robot_model(profile), cfg, box_min=profile.box_min,
+                   box_max=profile.box_max)
 
     # -- the model in a pose ---------------------------------------------------------------------
     def _model(self, joints: dict[str, float] | None

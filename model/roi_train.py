@@ -41,6 +41,7 @@ from robocal.model.train import usable_indices
 from robocal.model.votenet import (
     VoteNet,
     VoteNetConfig,
+    mirror_feats,
     roi_crop,
     roi_loss,
     rotate_yaw,
@@ -280,8 +281,7 @@ def mirror_crops(feats: torch.Tensor, boxes: torch.Tensor, gt: torch.Tensor
     """Crops (R,ROI_IN,K) and their truths (R,7) mirrored through each proposal's x-z plane:
     the crop's y negated (the region is symmetric in y) and the truth reflected with it, so
     that its offset y and heading correction d change sign. boxes (R,7) the proposals."""
-    feats = feats.clone()
-    feats[:, 1] = -feats[:, 1]
+    feats = mirror_feats(feats)
     local = rotate_yaw(gt[:, :3] - boxes[:, :3], -boxes[:, 6])
     local = local * local.new_tensor([1.0, -1.0, 1.0])
     out = gt.clone()

@@ -539,6 +539,14 @@ def heading_certainty(roi_out: torch.Tensor, heading_bins: int) -> torch.Tensor:
     return (prob * near).sum(-1)
 
 
+def mirror_feats(feats: torch.Tensor) -> torch.Tensor:
+    """(R,ROI_IN,K) crops -> the same crops mirrored through each box's x-z plane: y negated
+    (the region is symmetric in y, so that is the crop of the reflected cloud)."""
+    out = feats.clone()
+    out[:, 1] = -feats[:, 1]
+    return out
+
+
 def mirror_out(roi_out: torch.Tensor, heading_bins: int = 0) -> torch.Tensor:
     """(R,4+2) or (R,4+2H) RoiHead outputs on crops mirrored through the box's x-z plane
     (y negated) -> the outputs they stand for on the crops themselves: the offset's y and the
@@ -706,10 +714,10 @@ class VoteNet(nn.Module):
             feats.append(f[0])
             counts.append(c[0])
             if cfg.roi_mirror:
-                m = f[0].clone()
-                m[:, 1] = -m[:, 1]
-                feats.append(m)
+                feats.append(mirror_feats(f[0]))
                 counts.append(c[0])
+        if len(feats) == 1:  # one view (every shipped version): no copy, no fusing
+            return self.roi(feats[0], counts[0])
         R = len(boxes)
         out = self.roi(torch.cat(feats), torch.cat(counts)).view(len(feats), R, -1)
         if cfg.roi_mirror:

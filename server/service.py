@@ -89,12 +89,10 @@ class Service:
         det = Detector.load(self.settings.checkpoint, device=self.settings.device)
         if self.settings.verify:
             from robocal.model.refine import FitConfig, PoseFitter
-            from robocal.model.robot_model import load_robot_model
 
             prof = det.profile
             cfg = FitConfig(occluders_hide=self.settings.verify_occluders_hide)
-            self.fitter = PoseFitter(load_robot_model(prof), cfg,
-                                     box_min=prof.box_min, box_max=prof.box_max)
+            self.fitter = PoseFitter.for_profile(prof, cfg)
         log.info("model loaded in %.1f s: %s on %s, %d torch threads", time.perf_counter() - t0,
                  self.settings.checkpoint or "shipped weights", det.device, threads)
         return det

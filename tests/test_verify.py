@@ -33,8 +33,7 @@ def profile():
 
 @pytest.fixture(scope="module")
 def fitter(profile) -> PoseFitter:
-    return PoseFitter(load_robot_model(profile), box_min=profile.box_min,
-                      box_max=profile.box_max)
+    return PoseFitter.for_profile(profile)
 
 
 @pytest.fixture(scope="module")
@@ -363,8 +362,7 @@ def test_eval_model_heading_turns_round_only_the_boxes_the_fit_turned(
         "eval_model_heading", Path(__file__).parents[1] / "benchmarks" / "eval_model_heading.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    fitter = PoseFitter(load_robot_model(profile), FitConfig(starts=2), box_min=profile.box_min,
-                        box_max=profile.box_max)
+    fitter = PoseFitter.for_profile(profile, FitConfig(starts=2))
     for fid in arm_moving.ids[:3]:
         pts, T_true, _ = truth_upright(arm_moving, fid)
         T_back = T_true @ make_T(rot_z(np.pi), [0.0, 0.0, 0.0])
