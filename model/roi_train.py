@@ -220,6 +220,15 @@ class RoiTrainConfig:
     # which keeps its own): the floor's points left out of each crop before its points are
     # drawn, in training as in inference.
     roi_floor_cut: float = 0.0
+    # Share of each batch's crops cut by a random plane before their points are drawn: the
+    # points beyond it left out, each cut crop keeping a random share in [cut_keep_min, 1)
+    # of its points (plane_cut). It stands for the image's edge and a nearer surface, which
+    # on the composites of real recordings hide most of the robot (most show at most 5 of
+    # the box's 24 cells, and the arm that tells its heading best is out of the picture:
+    # docs/real-data.md): a head trained on whole robots leans on the arm and guesses where
+    # it is gone. The truth is the whole robot's, as for a robot the frame cuts.
+    cut_prob: float = 0.0
+    cut_keep_min: float = 0.25
 
 
 def load_crops(files: Sequence[str | Path]) -> dict[str, np.ndarray]:
@@ -247,21 +256,55 @@ def _dropout(feats: torch.Tensor, g: torch.Generator, keep_min: float) -> torch.
     return feats.gather(2, slot[:, None, :].expand_as(feats))
 
 
+def plane_cut(xyz: torch.Tensor, valid: torch.Tensor, normal: torch.Tensor,
+              keep: torch.Tensor) -> torch.Tensor:
+    """(R,3,H) points, (R,H) which slots hold one, (R,3) unit normals, (R,) shares in (0, 1]
+    -> (R,H) the slots kept: of each crop's valid points, the ceil(keep * n) lowest along its
+    normal (a half-space, so what is left is the crop cut by a plane; ties by slot)."""
+    R, _, H = xyz.shape
+    s = torch.einsum("rch,rc->rh", xyz, normal)
+    n = valid.sum(1)
+    order = torch.where(valid, s, math.inf).argsort(dim=1, stable=True)
+    rank = torch.empty_like(order)
+    rank.scatter_(1, order, torch.arange(H).expand(R, -1).contiguous())
+    kept = torch.ceil(keep * n).long().clamp(max=n)
+    return valid & (rank < kept[:, None])
+
+
+def random_cuts(feats: torch.Tensor, count: torch.Tensor, g: torch.Generator, prob: float,
+                keep_min: float) -> torch.Tensor:
+    """(R,C,H) crops holding min(count, H) distinct points -> (R,H) the slots kept after a
+    share ``prob`` of them (at random) are cut by a plane of uniformly random direction,
+    each keeping a share uniform in [keep_min, 1) of its points (``plane_cut``); the rest
+    keep all."""
+    R, _, H = feats.shape
+    valid = torch.arange(H)[None] < count.clamp(max=H)[:, None]
+    normal = torch.randn(R, 3, generator=g)
+    normal = normal / normal.norm(dim=1, keepdim=True).clamp_min(1e-9)
+    keep = keep_min + (1 - keep_min) * torch.rand(R, generator=g)
+    cut = torch.rand(R, generator=g) < prob
+    keep = torch.where(cut, keep, torch.ones_like(keep))
+    return plane_cut(feats[:, :3].float(), valid, normal, keep)
+
+
 def resample_crops(feats: torch.Tensor, count: torch.Tensor, k: int,
-                   g: torch.Generator | None, floor_cut: float = 0.0
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
+                   g: torch.Generator | None, floor_cut: float = 0.0,
+                   keep: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(R,C,H) crops, each holding min(count, H) distinct points in its first slots (count
     (R,) the points inside its region) -> (R,C,k) crops and their counts, as ``roi_crop``
     with K = k would draw them: k of the points drawn at random without repeats (g None:
     the first k, in order); a crop holding fewer keeps them all, repeated in order; none:
     zeros. With ``floor_cut`` (m) the points whose height above the floor (channel 3, / 2 m)
     is below it are not drawn, and the count is the share of the region's points above it
-    (exact where the crop holds every point of its region)."""
+    (exact where the crop holds every point of its region). ``keep`` (R,H): only those slots
+    are drawn (``random_cuts``), the count scaled alike."""
     R, C, H = feats.shape
     slot = torch.arange(H)
     valid = slot[None] < count.clamp(max=H)[:, None]  # (R,H) distinct points
     if floor_cut > 0:
         valid &= feats[:, 3].float() * 2.0 >= floor_cut
+    if keep is not None:
+        valid &= keep
     n = valid.sum(1)  # (R,)
     keys = torch.rand(R, H, generator=g) if g is not None else slot[None].float() / H
     order = torch.where(valid, keys, 2.0).argsort(dim=1)  # the drawable ones first
@@ -269,7 +312,7 @@ def resample_crops(feats: torch.Tensor, count: torch.Tensor, k: int,
     idx = order.gather(1, take)
     out = feats.gather(2, idx[:, None, :].expand(-1, C, -1))
     out = torch.where((n > 0)[:, None, None], out, torch.zeros_like(out))
-    if floor_cut > 0:
+    if floor_cut > 0 or keep is not None:
         full = count <= H
         share = n.float() / count.clamp(min=1).clamp(max=H).float()
         count = torch.where(full, n, torch.round(count.float() * share).long())
@@ -331,7 +374,7 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
                                       roi_floor_cut=rcfg.roi_floor_cut)
     # Drawn afresh each step (resampled, or the floor cut first): every slot is kept;
     # otherwise each crop's first slots are what the head draws.
-    redraw = rcfg.resample or cfg.roi_floor_cut > 0
+    redraw = rcfg.resample or cfg.roi_floor_cut > 0 or rcfg.cut_prob > 0
     if points < held and not redraw:
         data["feats"] = np.ascontiguousarray(data["feats"][..., :points])
     # Point dropout keeps the first keep_min * K slots of a crop and repeats them; centres
@@ -364,9 +407,11 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
     def step(idx: torch.Tensor, g: torch.Generator | None) -> tuple[torch.Tensor, dict]:
         feats, boxes, gt = t["feats"][idx].float(), t["boxes"][idx], t["gt"][idx]
         count = t["count"][idx]
-        if redraw:  # validation (g None) draws each crop's first points
+        if redraw:  # validation (g None) draws each crop's first points, uncut
+            keep = (random_cuts(feats, count, g, rcfg.cut_prob, rcfg.cut_keep_min)
+                    if g is not None and rcfg.cut_prob > 0 else None)
             feats, count = resample_crops(feats, count, points,
-                                          g if rcfg.resample else None, cfg.roi_floor_cut)
+                                          g if rcfg.resample else None, cfg.roi_floor_cut, keep)
         if g is not None and rcfg.mirror_prob > 0:
             m = torch.rand(len(idx), generator=g) < rcfg.mirror_prob
             if m.any():

@@ -618,6 +618,10 @@ def train_roi(
     floor_cut: Annotated[float, typer.Option(
         min=0.0, help="A new head's crops leave out the points within this many metres of "
                       "the floor (0: keep them, versions 3 to 7).")] = 0.0,
+    cut: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="Share of crops cut by a random plane before their points "
+                               "are drawn (the image's edge or a nearer surface hiding part "
+                               "of the robot); each keeps 25-100 % of its points.")] = 0.0,
 ) -> None:
     """Train the detector's second stage on crops; writes the first stage plus the head."""
     if heading_bins == 1:
@@ -636,7 +640,7 @@ def train_roi(
     rcfg = RoiTrainConfig(time_budget_min=time_budget, lr=lr, batch_size=batch_size,
                           threads=threads, roi_groups=groups, roi_heading_bins=heading_bins,
                           points=points, resample=resample_points, mirror_prob=mirror,
-                          roi_floor_cut=floor_cut)
+                          roi_floor_cut=floor_cut, cut_prob=cut)
     with _refused(ValueError):  # no crops in the files
         best = run(crops_dir, checkpoint or DEFAULT_WEIGHTS, out, rcfg, log=typer.echo)
     typer.echo(f"best: {best}")

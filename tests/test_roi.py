@@ -31,6 +31,8 @@ from robocal.model.roi_train import (
     label_boxes,
     load_crops,
     mirror_crops,
+    plane_cut,
+    random_cuts,
     resample_crops,
     train_roi,
 )
@@ -1122,6 +1124,57 @@ def test_resampling_a_crop_that_holds_its_whole_region_is_roi_crop(floor_cut: fl
         assert (want_n < count).any()  # the cut left points out
 
 
+def test_plane_cut_keeps_each_crops_lowest_share_along_its_normal() -> None:
+    """plane_cut against a brute-force loop: of each crop's valid slots, the ceil(keep * n)
+    with the smallest projection on its normal (ties to the lower slot), nothing else."""
+    g = torch.Generator().manual_seed(0)
+    R, H = 40, 50
+    xyz = torch.randint(-4, 5, (R, 3, H), generator=g).float() / 4  # ties on purpose
+    valid = torch.arange(H)[None] < torch.randint(0, H + 1, (R, 1), generator=g)
+    normal = torch.randn(R, 3, generator=g)
+    normal = normal / normal.norm(dim=1, keepdim=True)
+    keep = torch.rand(R, generator=g).clamp_min(0.01)
+    keep[:3] = torch.tensor([1.0, 0.01, 0.5])
+    got = plane_cut(xyz, valid, normal, keep)
+    for r in range(R):
+        slots = [h for h in range(H) if valid[r, h]]
+        s = {h: float(normal[r] @ xyz[r, :, h]) for h in slots}
+        ranked = sorted(slots, key=lambda h: (s[h], h))
+        want = set(ranked[:math.ceil(float(keep[r]) * len(slots))])
+        assert {h for h in range(H) if got[r, h]} == want, r
+    assert int(got[0].sum()) == int(valid[0].sum())  # keep 1: every valid slot
+
+
+def test_random_cuts_cut_the_share_asked_by_a_half_space_and_resample_draws_what_is_left(
+) -> None:
+    """random_cuts: with prob 0 every crop keeps its points; with prob 1 each keeps a share
+    in [keep_min, 1) of them, on one side of a plane (the generator's normal). resample_crops
+    with the kept slots draws only those, and scales the count by the share kept."""
+    rng = np.random.default_rng(0)
+    R, H, k = 30, 64, 16
+    count = torch.tensor(rng.integers(20, 200, R))
+    feats = torch.tensor(rng.uniform(-1, 1, (R, ROI_IN, H)), dtype=torch.float32)
+    valid = torch.arange(H)[None] < count.clamp(max=H)[:, None]
+    assert torch.equal(random_cuts(feats, count, torch.Generator().manual_seed(1), 0.0, 0.25),
+                       valid)
+    kept = random_cuts(feats, count, torch.Generator().manual_seed(1), 1.0, 0.25)
+    normal = torch.randn(R, 3, generator=torch.Generator().manual_seed(1))  # its first draw
+    share = kept.sum(1) / valid.sum(1)
+    assert torch.all(kept <= valid) and torch.all(share >= 0.25) and torch.all(share <= 1)
+    assert share.min() < 0.5 and share.max() > 0.8
+    for r in range(R):
+        s, dropped = normal[r] @ feats[r, :3], valid[r] & ~kept[r]
+        assert not dropped.any() or s[kept[r]].max() <= s[dropped].min(), r
+    out, n = resample_crops(feats, count, k, torch.Generator().manual_seed(2), 0.0, kept)
+    for r in range(R):
+        allowed = {tuple(p) for p in feats[r, :, kept[r]].T.tolist()}
+        assert {tuple(p) for p in out[r].T.tolist()} <= allowed
+    full = count <= H  # the crop holds its region: the count is what is left exactly
+    assert torch.equal(n[full], kept.sum(1)[full])
+    assert torch.equal(n[~full], torch.round(count[~full] * share[~full]).long())
+    assert full.any() and (~full).any()
+
+
 def test_mirrored_crops_are_the_crops_of_the_mirrored_cloud_and_negate_the_targets() -> None:
     """mirror_crops against ground truth: reflecting the cloud and the true box through a
     proposal's x-z plane and cropping again gives the crop with y negated (same draw: the
@@ -1194,12 +1247,12 @@ def test_a_head_with_heading_bins_trains_on_fewer_points_and_stacks_either_way(
     res = robocal("train-roi", *map(str, roi_run.crops), "--checkpoint", str(roi_run.first),
                   "--out", str(tmp_path / "aug"), "--heading-bins", "6", "--points",
                   str(fewer), "--groups", "4", "--time-budget", "0.05", "--threads", "1",
-                  "--resample-points", "--mirror", "0.5")
+                  "--resample-points", "--mirror", "0.5", "--cut", "0.5")
     assert res.returncode == 0, res.stderr
     aug, _ = load_checkpoint(tmp_path / "aug" / "best.pt")
     assert (aug.cfg.roi_heading_bins, aug.cfg.roi_points) == (6, fewer)
     meta = read_checkpoint(tmp_path / "aug" / "best.pt")["meta"]["roi"]["roi_train_config"]
-    assert (meta["resample"], meta["mirror_prob"]) == (True, 0.5)
+    assert (meta["resample"], meta["mirror_prob"], meta["cut_prob"]) == (True, 0.5, 0.5)
     # A head whose crops leave the floor out (--floor-cut) keeps its cut first or second in a
     # cascade, and the cascade is its heads run by hand, each with its own cut.
     res = robocal("train-roi", *map(str, roi_run.crops), "--checkpoint", str(roi_run.first),
