@@ -274,9 +274,10 @@ def plane_cut(xyz: torch.Tensor, valid: torch.Tensor, normal: torch.Tensor,
 def random_cuts(feats: torch.Tensor, count: torch.Tensor, g: torch.Generator, prob: float,
                 keep_min: float) -> torch.Tensor:
     """(R,C,H) crops holding min(count, H) distinct points -> (R,H) the slots kept after a
-    share ``prob`` of them (at random) are cut by a plane of uniformly random direction,
-    each keeping a share uniform in [keep_min, 1) of its points (``plane_cut``); the rest
-    keep all."""
+    share ``prob`` of them (at random) are cut by a plane, its normal uniformly random in
+    the crop's own coordinates (x, y, z each scaled to [-1, 1] over the region), each
+    keeping a share uniform in [keep_min, 1) of its points (``plane_cut``); the rest keep
+    all. Negatives are cut alike, so that a cut crop does not tell a robot from none."""
     R, _, H = feats.shape
     valid = torch.arange(H)[None] < count.clamp(max=H)[:, None]
     normal = torch.randn(R, 3, generator=g)
