@@ -6,18 +6,22 @@ unchanged (tests/test_augment.py checks exactly that). Boxes are (K,7) ``[c, siz
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from robocal.geometry.transforms import rot_z, wrap_angle
+
+if TYPE_CHECKING:
+    from robocal.model.profiles import RobotProfile
 
 
 def flip_x(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mirror x -> -x (about the y-z plane). Yaw becomes 180 deg - yaw, as the paper writes.
 
     A mirror is a valid augmentation only because the robot is symmetric about its own x-z
-    plane; a profile that is not should disable flips.
+    plane; for a profile that is not, ``for_profile`` turns the flips off.
     """
     p, b = points.copy(), boxes.copy()
     p[:, 0] = -p[:, 0]
@@ -74,6 +78,18 @@ class AugmentConfig:
     rotate_deg: float = 30.0  # uniform in [-rotate_deg, +rotate_deg], as VoteNet on SUN RGB-D
     scale_min: float = 0.9
     scale_max: float = 1.1
+
+
+def for_profile(cfg: AugmentConfig, profile: RobotProfile) -> tuple[AugmentConfig, str | None]:
+    """``cfg`` with its flips off where the profile's robot is not symmetric about its x-z
+    plane (``robot_model.mirror_symmetric``), and why (None: unchanged)."""
+    from robocal.model.robot_model import mirror_symmetric
+
+    if (cfg.flip_x or cfg.flip_y) and mirror_symmetric(profile) is False:
+        return replace(cfg, flip_x=0.0, flip_y=0.0), (
+            f"flips off: {profile.name!r} is not symmetric about its base's x-z plane, and a "
+            "mirrored robot would be one that does not exist")
+    return cfg, None
 
 
 def augment(

@@ -25,6 +25,7 @@ import torch
 
 from robocal.errors import UsageError
 from robocal.model.profiles import RobotProfile
+from robocal.model.robot_model import require_mirror_symmetric
 from robocal.model.votenet import VoteNet, VoteNetConfig
 
 CHECKPOINT_FORMAT = "robocal-votenet"
@@ -280,6 +281,11 @@ def export_weights(checkpoint: str | Path, out: str | Path,
             ckpt["config"] = VoteNetConfig.from_dict({**ckpt["config"], k: v}).to_dict()
         except ValueError as e:
             raise UsageError(f"{k}: {e}") from e
+        if k == "roi_mirror" and v:
+            try:
+                require_mirror_symmetric(RobotProfile.from_dict(ckpt["profile"]), "roi_mirror")
+            except ValueError as e:
+                raise UsageError(str(e)) from e
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_atomic(ckpt, out)

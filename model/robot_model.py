@@ -320,3 +320,50 @@ def load_robot_model(profile: RobotProfile) -> RobotModel:
     with contextlib.suppress(OSError):  # a read-only install: use the model uncached
         save_robot_model(rm, path, key)
     return rm
+
+
+# --- mirror symmetry ----------------------------------------------------------------------------
+
+# A robot counts as mirror-symmetric about its base's x-z plane when at most MAX_MIRROR_GAP of
+# its rigid surface lies more than MIRROR_TOL_M from the surface reflected (y -> -y).
+# husky_iiwa: 0.01 % at 3 cm (its arm sits on the base's centre line).
+MIRROR_TOL_M = 0.03
+MAX_MIRROR_GAP = 0.01
+
+
+def mirror_gap(rm: RobotModel, tol: float = MIRROR_TOL_M) -> float:
+    """The share of the robot's rigid surface (the links that never move) whose reflection
+    through the base's x-z plane lies more than ``tol`` (m) from that surface: 0 for a robot
+    symmetric about it. Mirroring a cloud (the first stage's flips, ``train-roi --mirror``,
+    ``export --roi-mirror``) is valid only for such a robot: a mirrored robot must be the
+    robot at another pose. (The arm's mirrored pose must also be one it can take, as
+    husky_iiwa's is; that is not checked here.)"""
+    from scipy.spatial import cKDTree
+
+    P, _, _ = rm.surface()
+    if not len(P):
+        return 0.0
+    d, _ = cKDTree(P).query(P * np.array([1.0, -1.0, 1.0], np.float32))
+    return float(np.mean(d > tol))
+
+
+def mirror_symmetric(profile: RobotProfile) -> bool | None:
+    """Whether the profile's robot is mirror-symmetric (``mirror_gap`` <= MAX_MIRROR_GAP);
+    None where its model can be neither read nor built here (no URDFs and no cache)."""
+    try:
+        rm = load_robot_model(profile)
+    except (OSError, ImportError, ValueError):
+        return None
+    return mirror_gap(rm) <= MAX_MIRROR_GAP
+
+
+def require_mirror_symmetric(profile: RobotProfile, what: str) -> None:
+    """ValueError unless the profile's robot is mirror-symmetric (an unknown one passes: a
+    server image may lack the URDFs, and the built-in robot is symmetric)."""
+    if mirror_symmetric(profile) is False:
+        gap = mirror_gap(load_robot_model(profile))
+        raise ValueError(f"{what} mirrors the robot, and {profile.name!r} is not symmetric "
+                         f"about its base's x-z plane ({100 * gap:.1f} % of its rigid surface "
+                         f"is more than {100 * MIRROR_TOL_M:.0f} cm from its mirror image): a "
+                         "mirrored robot would be one that does not exist")
+

@@ -34,9 +34,12 @@ import torch
 
 from robocal.geometry.transforms import wrap_angle
 from robocal.model.augment import AugmentConfig, augment
+from robocal.model.augment import for_profile as augment_for_profile
 from robocal.model.checkpoint import TRAINING_ONLY_KEYS, read_checkpoint, save_atomic
 from robocal.model.dataset import Dataset
 from robocal.model.detector import Detector
+from robocal.model.profiles import RobotProfile
+from robocal.model.robot_model import require_mirror_symmetric
 from robocal.model.train import usable_indices
 from robocal.model.votenet import (
     VoteNet,
@@ -119,6 +122,9 @@ def build_crops(data: Sequence[str | Path], checkpoint: str | Path | None, out_d
     if len(passes) != len(data):
         raise ValueError("passes: one count per dataset")
     det = Detector.load(checkpoint, device="cpu")
+    aug, why = augment_for_profile(aug, det.profile)
+    if why:
+        print(why)
     # Crops keep the floor whatever the detector's head cuts: train-roi cuts it, or not.
     cfg = replace(det.cfg, roi_points=ccfg.points or det.cfg.roi_points, roi_floor_cut=0.0)
     out_dir = Path(out_dir)
@@ -348,11 +354,14 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
     rcfg = rcfg or RoiTrainConfig()
     if rcfg.threads:
         torch.set_num_threads(rcfg.threads)
+    base = read_checkpoint(checkpoint)
+    if rcfg.mirror_prob > 0:
+        require_mirror_symmetric(RobotProfile.from_dict(base["profile"]),
+                                 f"mirror_prob {rcfg.mirror_prob}")
     # Not the hidden temporaries build_crops writes before its rename (glob matches them).
     files = sorted(p for c in crops for p in (Path(c).glob("*.npz") if Path(c).is_dir()
                                               else [Path(c)]) if not p.name.startswith("."))
     data = load_crops(files)
-    base = read_checkpoint(checkpoint)
     cfg = VoteNetConfig.from_dict(base["config"])
     if cfg.roi2:
         raise ValueError(f"{checkpoint} is a cascade of two heads: train each head on its own "

@@ -32,6 +32,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from robocal.model.augment import AugmentConfig, augment, subsample
+from robocal.model.augment import for_profile as augment_for_profile
 from robocal.model.checkpoint import (  # noqa: F401  export_weights: robocal/cli.py's name
     export_weights,
     make_checkpoint,
@@ -383,6 +384,10 @@ def train(
         tcfg = replace(TRAIN_CONFIGS[config_name], **(train_overrides or {}))
         if num_workers is not None:
             tcfg = replace(tcfg, num_workers=num_workers)
+        aug, why = augment_for_profile(tcfg.augment, profile)
+        if why:
+            print(why)
+            tcfg = replace(tcfg, augment=aug)
         metrics_path.unlink(missing_ok=True)
         best_path.unlink(missing_ok=True)
 
