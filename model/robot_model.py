@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import re
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -347,21 +348,30 @@ def mirror_gap(rm: RobotModel, tol: float = MIRROR_TOL_M) -> float:
     return float(np.mean(d > tol))
 
 
+def _profile_mirror_gap(profile: RobotProfile) -> float | None:
+    """``mirror_gap`` of the profile's model; None (with a warning) where the model can be
+    neither read nor built here: no URDFs and no cache, or a cache or URDF that does not
+    parse. A check that cannot be made must not stop what ran before it existed."""
+    try:
+        return mirror_gap(load_robot_model(profile))
+    except Exception as e:  # noqa: BLE001 - any failure to get the model: not checked
+        warnings.warn(f"{profile.name!r}: its model could not be loaded ({e}); its mirror "
+                      "symmetry is not checked", stacklevel=3)
+        return None
+
+
 def mirror_symmetric(profile: RobotProfile) -> bool | None:
     """Whether the profile's robot is mirror-symmetric (``mirror_gap`` <= MAX_MIRROR_GAP);
-    None where its model can be neither read nor built here (no URDFs and no cache)."""
-    try:
-        rm = load_robot_model(profile)
-    except (OSError, ImportError, ValueError):
-        return None
-    return mirror_gap(rm) <= MAX_MIRROR_GAP
+    None where its model cannot be had here (``_profile_mirror_gap``)."""
+    gap = _profile_mirror_gap(profile)
+    return None if gap is None else gap <= MAX_MIRROR_GAP
 
 
 def require_mirror_symmetric(profile: RobotProfile, what: str) -> None:
     """ValueError unless the profile's robot is mirror-symmetric (an unknown one passes: a
     server image may lack the URDFs, and the built-in robot is symmetric)."""
-    if mirror_symmetric(profile) is False:
-        gap = mirror_gap(load_robot_model(profile))
+    gap = _profile_mirror_gap(profile)
+    if gap is not None and gap > MAX_MIRROR_GAP:
         raise ValueError(f"{what} mirrors the robot, and {profile.name!r} is not symmetric "
                          f"about its base's x-z plane ({100 * gap:.1f} % of its rigid surface "
                          f"is more than {100 * MIRROR_TOL_M:.0f} cm from its mirror image): a "

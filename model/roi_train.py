@@ -278,14 +278,18 @@ def plane_cut(xyz: torch.Tensor, valid: torch.Tensor, normal: torch.Tensor,
 
 
 def random_cuts(feats: torch.Tensor, count: torch.Tensor, g: torch.Generator, prob: float,
-                keep_min: float) -> torch.Tensor:
+                keep_min: float, floor_cut: float = 0.0) -> torch.Tensor:
     """(R,C,H) crops holding min(count, H) distinct points -> (R,H) the slots kept after a
     share ``prob`` of them (at random) are cut by a plane, its normal uniformly random in
     the crop's own coordinates (x, y, z each scaled to [-1, 1] over the region), each
     keeping a share uniform in [keep_min, 1) of its points (``plane_cut``); the rest keep
-    all. Negatives are cut alike, so that a cut crop does not tell a robot from none."""
+    all. With ``floor_cut`` (m) the share is of the points above it (those the head draws),
+    the floor's never kept. Negatives are cut alike, so that a cut crop does not tell a
+    robot from none."""
     R, _, H = feats.shape
     valid = torch.arange(H)[None] < count.clamp(max=H)[:, None]
+    if floor_cut > 0:
+        valid &= feats[:, 3].float() * 2.0 >= floor_cut
     normal = torch.randn(R, 3, generator=g)
     normal = normal / normal.norm(dim=1, keepdim=True).clamp_min(1e-9)
     keep = keep_min + (1 - keep_min) * torch.rand(R, generator=g)
@@ -354,18 +358,20 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
     rcfg = rcfg or RoiTrainConfig()
     if rcfg.threads:
         torch.set_num_threads(rcfg.threads)
-    base = read_checkpoint(checkpoint)
-    if rcfg.mirror_prob > 0:
-        require_mirror_symmetric(RobotProfile.from_dict(base["profile"]),
-                                 f"mirror_prob {rcfg.mirror_prob}")
+    if not 0 < rcfg.cut_keep_min <= 1:
+        raise ValueError(f"cut_keep_min must be in (0, 1], got {rcfg.cut_keep_min}")
     # Not the hidden temporaries build_crops writes before its rename (glob matches them).
     files = sorted(p for c in crops for p in (Path(c).glob("*.npz") if Path(c).is_dir()
                                               else [Path(c)]) if not p.name.startswith("."))
     data = load_crops(files)
+    base = read_checkpoint(checkpoint)
     cfg = VoteNetConfig.from_dict(base["config"])
     if cfg.roi2:
         raise ValueError(f"{checkpoint} is a cascade of two heads: train each head on its own "
                          "and stack them with `robocal export A --then B`")
+    if rcfg.mirror_prob > 0:
+        require_mirror_symmetric(RobotProfile.from_dict(base["profile"]),
+                                 f"mirroring crops (mirror_prob {rcfg.mirror_prob})")
     if cfg.roi and (cfg.roi_groups, cfg.roi_heading_bins) != (rcfg.roi_groups,
                                                               rcfg.roi_heading_bins):
         log(f"{checkpoint} has a head with roi_groups {cfg.roi_groups}, roi_heading_bins "
@@ -382,7 +388,7 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
     cfg = cfg if cfg.roi else replace(cfg, roi=True, roi_groups=rcfg.roi_groups,
                                       roi_points=points, roi_heading_bins=rcfg.roi_heading_bins,
                                       roi_floor_cut=rcfg.roi_floor_cut)
-    # Drawn afresh each step (resampled, or the floor cut first): every slot is kept;
+    # Drawn afresh each step (resampled, or the floor cut or a plane's first): every slot is kept;
     # otherwise each crop's first slots are what the head draws.
     redraw = rcfg.resample or cfg.roi_floor_cut > 0 or rcfg.cut_prob > 0
     if points < held and not redraw:
@@ -418,8 +424,9 @@ def train_roi(crops: Sequence[str | Path], checkpoint: str | Path, out_dir: str 
         feats, boxes, gt = t["feats"][idx].float(), t["boxes"][idx], t["gt"][idx]
         count = t["count"][idx]
         if redraw:  # validation (g None) draws each crop's first points, uncut
-            keep = (random_cuts(feats, count, g, rcfg.cut_prob, rcfg.cut_keep_min)
-                    if g is not None and rcfg.cut_prob > 0 else None)
+            keep = (random_cuts(feats, count, g, rcfg.cut_prob, rcfg.cut_keep_min,
+                                cfg.roi_floor_cut) if g is not None and rcfg.cut_prob > 0
+                    else None)
             feats, count = resample_crops(feats, count, points,
                                           g if rcfg.resample else None, cfg.roi_floor_cut, keep)
         if g is not None and rcfg.mirror_prob > 0:

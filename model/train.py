@@ -384,12 +384,15 @@ def train(
         tcfg = replace(TRAIN_CONFIGS[config_name], **(train_overrides or {}))
         if num_workers is not None:
             tcfg = replace(tcfg, num_workers=num_workers)
-        aug, why = augment_for_profile(tcfg.augment, profile)
-        if why:
-            print(why)
-            tcfg = replace(tcfg, augment=aug)
         metrics_path.unlink(missing_ok=True)
         best_path.unlink(missing_ok=True)
+
+    # Flips off for a robot that is not mirror-symmetric, a resumed run's too (one begun
+    # before this check existed would otherwise go on flipping).
+    aug, why = augment_for_profile(tcfg.augment, profile)
+    if why:
+        print(why)
+        tcfg = replace(tcfg, augment=aug)
 
     # 2 cores: all of them for torch's intra-op threads; a loader worker mostly waits on
     # zlib/numpy while the main process computes.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -68,7 +69,12 @@ def test_mirroring_options_refuse_a_robot_that_is_not_symmetric(
         export_weights(off, tmp_path / "x.pt", {"roi_mirror": True})
     assert not (tmp_path / "x.pt").exists()
     export_weights(off, tmp_path / "y.pt", {"roi_draws": 2})  # no mirror: no check
-    with pytest.raises(ValueError, match="mirror_prob 0.5 mirrors the robot"):
-        train_roi([tmp_path / "none"], off, tmp_path / "run", RoiTrainConfig(mirror_prob=0.5))
+    first = export_weights(off, tmp_path / "first.pt", no_heads=True)  # train-roi's input
+    crops = tmp_path / "crops.npz"
+    np.savez(crops, feats=np.zeros((2, 4, 8), np.float32), count=np.full(2, 8),
+             boxes=np.zeros((2, 7), np.float32), gt=np.zeros((2, 7), np.float32),
+             label=np.array([1, 0]), score1=np.ones(2, np.float32), frame=np.arange(2))
+    with pytest.raises(ValueError, match=r"mirroring crops \(mirror_prob 0.5\) mirrors"):
+        train_roi([crops], first, tmp_path / "run", RoiTrainConfig(mirror_prob=0.5))
     assert not (tmp_path / "run").exists()
     export_weights(DEFAULT_WEIGHTS, tmp_path / "z.pt", {"roi_mirror": True})

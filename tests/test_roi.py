@@ -1140,7 +1140,7 @@ def test_plane_cut_keeps_each_crops_lowest_share_along_its_normal() -> None:
         slots = [h for h in range(H) if valid[r, h]]
         s = {h: float(normal[r] @ xyz[r, :, h]) for h in slots}
         ranked = sorted(slots, key=lambda h: (s[h], h))
-        want = set(ranked[:math.ceil(float(keep[r]) * len(slots))])
+        want = set(ranked[:int(torch.ceil(keep[r] * len(slots)))])  # float32, as the code
         assert {h for h in range(H) if got[r, h]} == want, r
     assert int(got[0].sum()) == int(valid[0].sum())  # keep 1: every valid slot
 
@@ -1173,6 +1173,11 @@ def test_random_cuts_cut_the_share_asked_by_a_half_space_and_resample_draws_what
     assert torch.equal(n[full], kept.sum(1)[full])
     assert torch.equal(n[~full], torch.round(count[~full] * share[~full]).long())
     assert full.any() and (~full).any()
+    # With the floor cut the share is of the points above it, the floor's never kept.
+    above = valid & (feats[:, 3] * 2.0 >= 0.5)
+    kept = random_cuts(feats, count, torch.Generator().manual_seed(1), 1.0, 0.25, 0.5)
+    assert torch.all(kept <= above)
+    assert torch.all(kept.sum(1) >= torch.ceil(0.25 * above.sum(1)))
 
 
 def test_mirrored_crops_are_the_crops_of_the_mirrored_cloud_and_negate_the_targets() -> None:
