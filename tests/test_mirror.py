@@ -78,3 +78,23 @@ def test_mirroring_options_refuse_a_robot_that_is_not_symmetric(
         train_roi([crops], first, tmp_path / "run", RoiTrainConfig(mirror_prob=0.5))
     assert not (tmp_path / "run").exists()
     export_weights(DEFAULT_WEIGHTS, tmp_path / "z.pt", {"roi_mirror": True})
+
+
+def test_training_turns_the_flips_off_for_a_robot_that_is_not_symmetric(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    """train() on data whose robot is judged not symmetric: it says so and its checkpoint's
+    training config has no flips; the shipped robot keeps them."""
+    import robocal.model.robot_model as robot_model
+    from robocal.model.train import train
+    from tests.test_votenet import _tiny_overrides, make_dataset
+
+    make_dataset(tmp_path / "data", 3, seed=1)
+    kw = dict(device="cpu", num_workers=0, model_overrides=_tiny_overrides(), progress=False,
+              train_overrides={"iterations": 1, "batch_size": 2, "val_every": 10})
+    kept = read_checkpoint(train(tmp_path / "data", "cpu", tmp_path / "a", **kw).last)
+    assert kept["train_config"]["augment"]["flip_x"] == 0.5
+    monkeypatch.setattr(robot_model, "mirror_symmetric", lambda profile: False)
+    off = read_checkpoint(train(tmp_path / "data", "cpu", tmp_path / "b", **kw).last)
+    aug = off["train_config"]["augment"]
+    assert (aug["flip_x"], aug["flip_y"]) == (0.0, 0.0)
+    assert "flips off" in capsys.readouterr().out
