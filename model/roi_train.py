@@ -262,6 +262,16 @@ def _dropout(feats: torch.Tensor, g: torch.Generator, keep_min: float) -> torch.
     return feats.gather(2, slot[:, None, :].expand_as(feats))
 
 
+def _drawable(feats: torch.Tensor, count: torch.Tensor, floor_cut: float) -> torch.Tensor:
+    """(R,C,H) crops holding min(count, H) distinct points -> (R,H) the slots a head may
+    draw: the distinct points, those within ``floor_cut`` (m) of the floor (channel 3 is
+    the height above it / 2 m) left out."""
+    valid = torch.arange(feats.shape[-1])[None] < count.clamp(max=feats.shape[-1])[:, None]
+    if floor_cut > 0:
+        valid &= feats[:, 3].float() * 2.0 >= floor_cut
+    return valid
+
+
 def plane_cut(xyz: torch.Tensor, valid: torch.Tensor, normal: torch.Tensor,
               keep: torch.Tensor) -> torch.Tensor:
     """(R,3,H) points, (R,H) which slots hold one, (R,3) unit normals, (R,) shares in (0, 1]
@@ -286,10 +296,8 @@ def random_cuts(feats: torch.Tensor, count: torch.Tensor, g: torch.Generator, pr
     all. With ``floor_cut`` (m) the share is of the points above it (those the head draws),
     the floor's never kept. Negatives are cut alike, so that a cut crop does not tell a
     robot from none."""
-    R, _, H = feats.shape
-    valid = torch.arange(H)[None] < count.clamp(max=H)[:, None]
-    if floor_cut > 0:
-        valid &= feats[:, 3].float() * 2.0 >= floor_cut
+    R = len(feats)
+    valid = _drawable(feats, count, floor_cut)
     normal = torch.randn(R, 3, generator=g)
     normal = normal / normal.norm(dim=1, keepdim=True).clamp_min(1e-9)
     keep = keep_min + (1 - keep_min) * torch.rand(R, generator=g)
@@ -311,9 +319,7 @@ def resample_crops(feats: torch.Tensor, count: torch.Tensor, k: int,
     are drawn (``random_cuts``), the count scaled alike."""
     R, C, H = feats.shape
     slot = torch.arange(H)
-    valid = slot[None] < count.clamp(max=H)[:, None]  # (R,H) distinct points
-    if floor_cut > 0:
-        valid &= feats[:, 3].float() * 2.0 >= floor_cut
+    valid = _drawable(feats, count, floor_cut)  # (R,H)
     if keep is not None:
         valid &= keep
     n = valid.sum(1)  # (R,)
