@@ -89,6 +89,15 @@ class SynthConfig:
     # in view and a quarter of the frames lose the robot (docs/real-data.md, "What the
     # composites show").
     partial_aim_sigma_m: float = 0.7
+    # Sequences in which the headset looks down at the floor around the robot instead of at
+    # it, as someone looking at a desk, a cart or the floor near the robot does: pitched
+    # down look_down_pitch_deg, turned up to look_down_yaw_deg off the robot's direction, so
+    # that the image's edges cut the robot from above (its top and arm out of the picture,
+    # as in most composites of real recordings: docs/real-data.md). 0 (the default) draws
+    # nothing, so sets rendered without it are unchanged.
+    p_look_down: float = 0.0
+    look_down_pitch_deg: tuple[float, float] = (20.0, 55.0)
+    look_down_yaw_deg: float = 40.0
     # Headset to robot box centre, horizontal: from arm's length to beyond the long-throw
     # range (points past sensor.max_m are cut; a frame without robot points is no-robot).
     distance_m: tuple[float, float] = (0.8, 5.0)
@@ -171,6 +180,14 @@ class SynthConfig:
     def __post_init__(self) -> None:
         if self.tof not in ("full", "basic"):
             raise ValueError(f"tof must be 'full' or 'basic', got {self.tof!r}")
+        lo, hi = self.look_down_pitch_deg
+        # Straight down (90) leaves look_at no horizontal direction to turn the camera by.
+        if not 0 <= lo <= hi <= 85:
+            raise ValueError(f"look_down_pitch_deg needs 0 <= min <= max <= 85, got "
+                             f"{self.look_down_pitch_deg}")
+        if not 0 <= self.p_look_down <= 1 or not 0 <= self.look_down_yaw_deg <= 180:
+            raise ValueError(f"p_look_down must be in [0, 1] and look_down_yaw_deg in [0, 180], "
+                             f"got {self.p_look_down}, {self.look_down_yaw_deg}")
 
     @classmethod
     def synth2(cls, **overrides) -> SynthConfig:
@@ -881,6 +898,10 @@ def plan_sequence(rng: np.random.Generator, cfg: SynthConfig, profile: RobotProf
     partial = rng.random() < cfg.p_partial
     aim_sigma = cfg.partial_aim_sigma_m if partial else 0.2
     aim_offset = rng.normal(0, aim_sigma, size=3) * [1, 1, 0.5]
+    look_down = None  # (pitch, yaw off the robot), radians: drawn only where asked
+    if cfg.p_look_down > 0 and rng.random() < cfg.p_look_down:
+        look_down = (np.radians(rng.uniform(*cfg.look_down_pitch_deg)),
+                     np.radians(rng.uniform(-1, 1) * cfg.look_down_yaw_deg))
     center_base = profile.box_center_base
     camera_poses = []
     for k in range(n_frames):
@@ -891,6 +912,11 @@ def plan_sequence(rng: np.random.Generator, cfg: SynthConfig, profile: RobotProf
         eye = np.array([c[0] + r * np.cos(az), c[1] + r * np.sin(az),
                         height + 0.02 * np.sin(2 * np.pi * 1.8 * tk)])
         target = c + aim_offset + rng.normal(0, 0.05, size=3)
+        if look_down is not None:
+            pitch, yaw_off = look_down
+            yaw = np.arctan2(c[1] - eye[1], c[0] - eye[0]) + yaw_off
+            target = eye + np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw),
+                                     -np.sin(pitch)])
         if rng.random() < cfg.p_look_away:
             # Turn the head away: the robot leaves the field of view.
             away = rot_z(rng.uniform(np.pi / 2, 3 * np.pi / 2)) @ (target - eye)
@@ -899,7 +925,9 @@ def plan_sequence(rng: np.random.Generator, cfg: SynthConfig, profile: RobotProf
         camera_poses.append(look_at(eye, target, roll))
     return SequencePlan(T_map_world=T_map_world, robot_present=rng.random() >= cfg.p_robot_absent,
                         robot_poses=robot_poses, camera_poses=camera_poses, times=times,
-                        extra={"partial": bool(partial)})
+                        extra={"partial": bool(partial)} if look_down is None else
+                        {"partial": bool(partial), "look_down_deg": [
+                            round(float(np.degrees(a)), 2) for a in look_down]})
 
 
 def _free(xy: np.ndarray, keep_out: list[tuple[np.ndarray, float]], radius: float) -> bool:

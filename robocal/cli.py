@@ -268,6 +268,17 @@ def synth(
                                "off its box (otherwise the room keeps clear of it).")] = 0.0,
     distance: Annotated[tuple[float, float] | None, typer.Option(
         help="Headset to robot, horizontal metres, min max (default 0.8 5.0).")] = None,
+    look_down: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="Share of sequences in which the headset looks down at the "
+                               "floor near the robot (pitched, turned off it), so that the "
+                               "image's edges cut the robot from above, as in most "
+                               "composites of real recordings.")] = 0.0,
+    look_down_pitch: Annotated[tuple[float, float] | None, typer.Option(
+        help="Those sequences' pitch below the horizon, degrees, min max (default 20 55).")]
+    = None,
+    look_down_yaw: Annotated[float | None, typer.Option(
+        min=0.0, max=180.0, help="How far they turn off the robot's direction, at most, "
+                                 "degrees (default 40).")] = None,
 ) -> None:
     """Render synthetic headset depth frames of the robot in randomised rooms."""
     if lut is not None and not lut.is_file():
@@ -275,7 +286,8 @@ def synth(
     if tof not in ("full", "basic"):
         raise UsageError(f"--tof must be full or basic, got {tof!r}")
     over: dict = {"frames_per_sequence": frames_per_sequence, "p_decoy": decoys,
-                  "arm": arm.value, "tof": tof, "p_crowded": crowded}
+                  "arm": arm.value, "tof": tof, "p_crowded": crowded,
+                  "p_look_down": look_down}
     if robot_absent is not None:
         over["p_robot_absent"] = robot_absent
     if look_away is not None:
@@ -286,6 +298,13 @@ def synth(
         over["p_partial"] = partial
     if partial_aim is not None:
         over["partial_aim_sigma_m"] = partial_aim
+    if look_down_pitch is not None:
+        if not 0 <= look_down_pitch[0] <= look_down_pitch[1] <= 85:
+            raise UsageError(f"--look-down-pitch needs 0 <= min <= max <= 85, got "
+                             f"{look_down_pitch}")
+        over["look_down_pitch_deg"] = tuple(look_down_pitch)
+    if look_down_yaw is not None:
+        over["look_down_yaw_deg"] = look_down_yaw
     if distance is not None:
         if not 0 < distance[0] <= distance[1]:
             raise UsageError(f"--distance needs 0 < min <= max, got {distance}")

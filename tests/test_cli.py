@@ -78,6 +78,7 @@ def taken_port() -> Iterator[int]:
     (["label", "missing"], ["missing"]),
     (["serve", "--checkpoint", "missing.pt", "--port", "0"], ["missing.pt", "not found"]),
     (["synth", "--out", "x", "--distractors", "3", "1"], ["min <= max"]),
+    (["synth", "--out", "x", "--look-down-pitch", "30", "90"], ["--look-down-pitch", "85"]),
     (["train", "--bogus"], ["--bogus"]),
     (["demo", "--checkpoint", "missing.pt"], ["missing.pt"]),
     (["crops", "missing", "--out", "OUT"], ["missing", "no such directory"]),

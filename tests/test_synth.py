@@ -3,6 +3,7 @@
 import filecmp
 
 import numpy as np
+import pytest
 
 from robocal.geometry.boxes import points_in_box
 from robocal.geometry.transforms import T_from_list, inv_T, transform_points
@@ -183,3 +184,36 @@ def test_partial_sequences_aim_further_off_the_robot_as_asked() -> None:
     wide = [off_axis_deg(SynthConfig(p_partial=1.0, partial_aim_sigma_m=1.5, p_look_away=0.0), s)
             for s in range(40)]
     assert np.median(wide) > 2 * np.median(centred) and np.median(wide) > 15.0
+
+
+def test_look_down_sequences_pitch_the_headset_as_asked_and_leave_other_sets_unchanged() -> None:
+    from robocal.model.profiles import load_profile
+    from robocal.model.synth import plan_sequence
+
+    prof = load_profile("husky_iiwa")
+    # Off (the default), nothing more is drawn: the same plans, so earlier sets stay the same.
+    for seed in range(5):
+        a = plan_sequence(np.random.default_rng(seed), SynthConfig(), prof, 5.0, 10)
+        b = plan_sequence(np.random.default_rng(seed),
+                          SynthConfig(p_look_down=0.0, look_down_pitch_deg=(60.0, 70.0)),
+                          prof, 5.0, 10)
+        assert all(np.array_equal(x, y) for x, y in zip(a.camera_poses, b.camera_poses,
+                                                        strict=True))
+        assert "look_down_deg" not in a.extra
+    cfg = SynthConfig(p_look_down=1.0, look_down_pitch_deg=(40.0, 50.0), look_down_yaw_deg=30.0,
+                      p_look_away=0.0)
+    for seed in range(20):
+        plan = plan_sequence(np.random.default_rng(seed), cfg, prof, 5.0, 6)
+        pitch, yaw_off = plan.extra["look_down_deg"]
+        assert 40.0 <= pitch <= 50.0 and abs(yaw_off) <= 30.0
+        for T_mb, T_mc in zip(plan.robot_poses, plan.camera_poses, strict=True):
+            axis = T_mc[:3, 2]  # the optical axis in the map (z up)
+            assert np.degrees(np.arcsin(-axis[2])) == pytest.approx(pitch, abs=0.01)
+            c = T_mb[:3, :3] @ prof.box_center_base + T_mb[:3, 3]
+            to_robot = np.arctan2(*(c - T_mc[:3, 3])[1::-1])
+            off = np.degrees(np.angle(np.exp(1j * (np.arctan2(axis[1], axis[0]) - to_robot))))
+            assert off == pytest.approx(yaw_off, abs=0.01)
+            # The headset is still at head height and at the asked distance.
+            assert cfg.head_height_m[0] - 0.03 <= T_mc[2, 3] <= cfg.head_height_m[1] + 0.03
+    with pytest.raises(ValueError, match="look_down_pitch_deg"):
+        SynthConfig(look_down_pitch_deg=(30.0, 90.0))
