@@ -57,3 +57,8 @@ train_head r $C $CL &
 r=$!
 train_head r2 $C $CL $CL  # the look-down crops counted twice
 wait $r  # a failure in the background run fails the recipe (a bare wait returns 0)
+
+# Candidates S and S2 (the rule's amendment): R's and R2's first heads alone, without
+# version 3's head after them; nothing retrained.
+robocal export $W/run_r/best.pt $W/s_r.pt --roi-heading-score 1
+robocal export $W/run_r2/best.pt $W/s_r2.pt --roi-heading-score 1
