@@ -898,7 +898,9 @@ def plan_sequence(rng: np.random.Generator, cfg: SynthConfig, profile: RobotProf
     partial = rng.random() < cfg.p_partial
     aim_sigma = cfg.partial_aim_sigma_m if partial else 0.2
     aim_offset = rng.normal(0, aim_sigma, size=3) * [1, 1, 0.5]
-    look_down = None  # (pitch, yaw off the robot), radians: drawn only where asked
+    # (pitch, turn off the robot), radians; drawn only where asked, so that sets rendered
+    # without the option draw what they drew before it existed.
+    look_down: tuple[float, float] | None = None
     if cfg.p_look_down > 0 and rng.random() < cfg.p_look_down:
         look_down = (np.radians(rng.uniform(*cfg.look_down_pitch_deg)),
                      np.radians(rng.uniform(-1, 1) * cfg.look_down_yaw_deg))
@@ -923,11 +925,13 @@ def plan_sequence(rng: np.random.Generator, cfg: SynthConfig, profile: RobotProf
             target = eye + away
         roll = np.radians(rng.normal(0, 3))
         camera_poses.append(look_at(eye, target, roll))
+    # A sequence that looks down ignores the aim point, so it is not "partial".
+    extra: dict = {"partial": bool(partial) and look_down is None}
+    if look_down is not None:
+        extra["look_down_deg"] = [round(float(np.degrees(a)), 2) for a in look_down]
     return SequencePlan(T_map_world=T_map_world, robot_present=rng.random() >= cfg.p_robot_absent,
                         robot_poses=robot_poses, camera_poses=camera_poses, times=times,
-                        extra={"partial": bool(partial)} if look_down is None else
-                        {"partial": bool(partial), "look_down_deg": [
-                            round(float(np.degrees(a)), 2) for a in look_down]})
+                        extra=extra)
 
 
 def _free(xy: np.ndarray, keep_out: list[tuple[np.ndarray, float]], radius: float) -> bool:

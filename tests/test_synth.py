@@ -191,15 +191,17 @@ def test_look_down_sequences_pitch_the_headset_as_asked_and_leave_other_sets_unc
     from robocal.model.synth import plan_sequence
 
     prof = load_profile("husky_iiwa")
-    # Off (the default), nothing more is drawn: the same plans, so earlier sets stay the same.
-    for seed in range(5):
-        a = plan_sequence(np.random.default_rng(seed), SynthConfig(), prof, 5.0, 10)
-        b = plan_sequence(np.random.default_rng(seed),
-                          SynthConfig(p_look_down=0.0, look_down_pitch_deg=(60.0, 70.0)),
-                          prof, 5.0, 10)
-        assert all(np.array_equal(x, y) for x, y in zip(a.camera_poses, b.camera_poses,
-                                                        strict=True))
-        assert "look_down_deg" not in a.extra
+    # Off (the default), nothing more is drawn: the plans are those the generator drew before
+    # the option existed (sums of their poses, recorded at 58153f0), so earlier sets stay the
+    # same whatever its other settings.
+    before = {0: (37.357251936, 41.702896597), 1: (29.712761186, 26.490425819),
+              2: (11.188949192, 51.465039071)}
+    for seed, (cams, robots) in before.items():
+        for cfg in (SynthConfig(), SynthConfig(look_down_pitch_deg=(60.0, 70.0))):
+            plan = plan_sequence(np.random.default_rng(seed), cfg, prof, 5.0, 10)
+            assert sum(T.sum() for T in plan.camera_poses) == pytest.approx(cams, abs=1e-8)
+            assert sum(T.sum() for T in plan.robot_poses) == pytest.approx(robots, abs=1e-8)
+            assert "look_down_deg" not in plan.extra
     cfg = SynthConfig(p_look_down=1.0, look_down_pitch_deg=(40.0, 50.0), look_down_yaw_deg=30.0,
                       p_look_away=0.0)
     for seed in range(20):
@@ -213,7 +215,7 @@ def test_look_down_sequences_pitch_the_headset_as_asked_and_leave_other_sets_unc
             to_robot = np.arctan2(*(c - T_mc[:3, 3])[1::-1])
             off = np.degrees(np.angle(np.exp(1j * (np.arctan2(axis[1], axis[0]) - to_robot))))
             assert off == pytest.approx(yaw_off, abs=0.01)
-            # The headset is still at head height and at the asked distance.
+            # The headset is still at head height.
             assert cfg.head_height_m[0] - 0.03 <= T_mc[2, 3] <= cfg.head_height_m[1] + 0.03
     with pytest.raises(ValueError, match="look_down_pitch_deg"):
         SynthConfig(look_down_pitch_deg=(30.0, 90.0))
