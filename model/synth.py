@@ -914,7 +914,7 @@ def plan_sequence(rng: np.random.Generator, cfg: SynthConfig, profile: RobotProf
         eye = np.array([c[0] + r * np.cos(az), c[1] + r * np.sin(az),
                         height + 0.02 * np.sin(2 * np.pi * 1.8 * tk)])
         target = c + aim_offset + rng.normal(0, 0.05, size=3)
-        if look_down is not None:
+        if look_down is not None:  # the aim point above is drawn all the same: one stream
             pitch, yaw_off = look_down
             yaw = np.arctan2(c[1] - eye[1], c[0] - eye[0]) + yaw_off
             target = eye + np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw),

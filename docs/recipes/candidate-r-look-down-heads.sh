@@ -27,10 +27,10 @@ K="$W/kinect_fov_320x288.npy"
 [ -f "$K" ] || python - "$K" <<'EOF'
 import sys
 import numpy as np
-w, h = 320, 288
-fx, fy = 160 / (319.5 / 525.0), 144 / (239.5 / 525.0)  # TUM fr1's fx = fy = 525 at 640 x 480
-u, v = (np.arange(w) + 0.5 - w / 2) / fx, (np.arange(h) + 0.5 - h / 2) / fy
-np.save(sys.argv[1], np.stack(np.meshgrid(u, v), -1).astype(np.float32))
+from robocal.geometry.sensors import lut_from_intrinsics
+# TUM fr1's fx = fy = 525, cx 319.5, cy 239.5 at 640 x 480: the same angles at 320 x 288.
+fx, fy = 160 / (319.5 / 525.0), 144 / (239.5 / 525.0)
+np.save(sys.argv[1], lut_from_intrinsics(320, 288, fx, fy, 159.5, 143.5))
 EOF
 L=model/lenses/hl2_longthrow_uv2xy_hl2ss.npy
 LD=(--look-down 0.85 --look-down-pitch 30 65 --look-down-yaw 45 --distance 0.8 3.0 --arm random
