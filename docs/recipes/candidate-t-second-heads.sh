@@ -1,0 +1,42 @@
+#!/bin/bash
+# The sixteenth session's candidates (issue #12; docs/model-card.md, "Tried: the second head
+# trained on views that look down"; the rule and its outcome:
+# docs/eval/rule-second-head-sixteenth-session.md).
+#
+#     bash docs/recipes/candidate-t-second-heads.sh WORK_DIR
+#
+# A new second head of version 3's shape (a plain PointNet on 512 points, direct heading)
+# trained on candidate H's crops plus the look-down crops of candidate R's recipe
+# (docs/recipes/candidate-r-look-down-heads.sh, which must have run in WORK_DIR: it leaves
+# crops-ld, run_r and the first-stage file). Head T counts the look-down crops once, head
+# T2 twice. Each goes after R's first head and after version 7's (candidate I's run_bins,
+# docs/recipes/candidate-i-heading-bins.sh), with heading score 1: four cascades. On this
+# project's machine (2 vCPU, no GPU): the two heads 40 minutes side by side on one thread
+# each (about 4 iterations a second each). Run it with the project's virtual environment
+# active (robocal, python).
+set -euo pipefail
+export GLIBC_TUNABLES=glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=17179869184
+W=${1:?WORK_DIR}
+C="$W/crops-h" CL="$W/crops-ld" F="$W/v5-first-stage.pt" R="$W/run_r/best.pt" I="$W/run_bins/best.pt"
+for p in "$C" "$CL" "$F" "$R" "$I"; do
+  [ -e "$p" ] || { echo "missing $p: run the recipes of candidates I and R in $W first"; exit 2; }
+done
+trap 'kill $(jobs -p) 2>/dev/null || true' EXIT  # a failed step stops its background twin
+
+second_head() {  # NAME CROPS...
+  local name=$1; shift
+  robocal train-roi "$@" --checkpoint "$F" --out "$W/run_$name" --groups 0 --points 512 \
+    --resample-points --mirror 0.5 --time-budget 40 --threads 1
+}
+second_head t "$C" "$CL" &
+t=$!
+second_head t2 "$C" "$CL" "$CL"  # the look-down crops counted twice (their validation crops too)
+wait $t  # a failure in the background run fails the recipe (a bare wait returns 0)
+
+for h in t t2; do
+  for first in "R:$R" "7:$I"; do
+    tag=${first%%:*}${h^^}
+    robocal export "${first#*:}" "$W/$tag-cascade.pt" --then "$W/run_$h/best.pt"
+    robocal export "$W/$tag-cascade.pt" "$W/$tag.pt" --roi-heading-score 1
+  done
+done
