@@ -462,11 +462,21 @@ def test_second_stage_is_optional_and_old_weights_load_strictly() -> None:
     for k, v in v3.items():
         if k.startswith("roi."):
             assert torch.equal(v6["model"][k.replace("roi.", "roi2.", 1)], v), k
-    # The shipped ones (version 7): version 6's tensors, its heading certainty in the score.
+    # Version 7: version 6's tensors, its heading certainty in the score.
+    model7, v7 = load_checkpoint(DEFAULT_WEIGHTS.with_name("husky_iiwa-v7.pt"))
+    assert v7["config"] == {**v6["config"], "roi_heading_score": 1.0}
+    assert v7["model"].keys() == v6["model"].keys()
+    assert all(torch.equal(v, v6["model"][k]) for k, v in v7["model"].items())
+    # The shipped ones (version 8): version 7 with a new second head of version 3's shape
+    # (trained on crops that include views looking down at the robot); all else version 7's.
     model, shipped = load_checkpoint(DEFAULT_WEIGHTS)
-    assert shipped["config"] == {**v6["config"], "roi_heading_score": 1.0}
-    assert shipped["model"].keys() == v6["model"].keys()
-    assert all(torch.equal(v, v6["model"][k]) for k, v in shipped["model"].items())
+    # Its file also spells out the fields added since version 7, at their defaults.
+    assert model.cfg == model7.cfg
+    assert shipped["model"].keys() == v7["model"].keys()
+    second = [k for k in v7["model"] if k.startswith("roi2.")]
+    assert second and any(not torch.equal(shipped["model"][k], v7["model"][k]) for k in second)
+    assert all(torch.equal(v, v7["model"][k]) for k, v in shipped["model"].items()
+               if k not in second)
 
 
 def test_config_round_trips_the_roi_fields() -> None:
