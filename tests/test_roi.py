@@ -430,7 +430,7 @@ def test_second_stage_is_optional_and_old_weights_load_strictly() -> None:
     assert plain.roi is None
     assert not any(k.startswith("roi.") for k in plain.state_dict())
     # load_checkpoint loads strictly: weights from before the second stage (no roi in their
-    # config) still do, and the shipped ones (version 3) carry it.
+    # config) still do, and version 3 (and every version since) carries it.
     for v in ("v1", "v2"):
         model, ckpt = load_checkpoint(DEFAULT_WEIGHTS.with_name(f"husky_iiwa-{v}.pt"))
         assert model.roi is None and not model.cfg.roi, v
@@ -474,7 +474,11 @@ def test_second_stage_is_optional_and_old_weights_load_strictly() -> None:
     assert model.cfg == model7.cfg
     assert shipped["model"].keys() == v7["model"].keys()
     second = [k for k in v7["model"] if k.startswith("roi2.")]
-    assert second and any(not torch.equal(shipped["model"][k], v7["model"][k]) for k in second)
+    weights = [k for k in second if k.endswith((".weight", ".bias"))]
+    assert weights and all(not torch.equal(shipped["model"][k], v7["model"][k]) for k in weights)
+    trained = shipped["meta"]["roi2"]["roi_train_config"]
+    assert (trained["roi_groups"], trained["points"], trained["resample"]) == (0, 512, True)
+    assert trained["mirror_prob"] == 0.5
     assert all(torch.equal(v, v7["model"][k]) for k, v in shipped["model"].items()
                if k not in second)
 

@@ -1,14 +1,15 @@
 #!/bin/bash
-# The sixteenth session's candidates (issue #12; docs/model-card.md, "Tried: the second head
-# trained on views that look down"; the rule and its outcome:
-# docs/eval/rule-second-head-sixteenth-session.md).
+# The sixteenth session's candidates, of which 7T shipped as version 8 (issue #12;
+# docs/model-card.md, "Version 8: a second head trained on views that look down"; the rule
+# and its outcome: docs/eval/rule-second-head-sixteenth-session.md).
 #
 #     bash docs/recipes/candidate-t-second-heads.sh WORK_DIR
 #
 # A new second head of version 3's shape (a plain PointNet on 512 points, direct heading)
-# trained on candidate H's crops plus the look-down crops of candidate R's recipe
-# (docs/recipes/candidate-r-look-down-heads.sh, which must have run in WORK_DIR: it leaves
-# crops-ld, run_r and the first-stage file). Head T counts the look-down crops once, head
+# trained on candidate H's crops plus the look-down crops of candidate R's recipe. Both
+# candidate I's recipe (docs/recipes/candidate-i-heading-bins.sh: crops-h, v5-first-stage.pt,
+# run_bins) and candidate R's (docs/recipes/candidate-r-look-down-heads.sh: crops-ld, run_r)
+# must have run in WORK_DIR. Head T counts the look-down crops once, head
 # T2 twice. Each goes after R's first head and after version 7's (candidate I's run_bins,
 # docs/recipes/candidate-i-heading-bins.sh), with heading score 1: four cascades. On this
 # project's machine (2 vCPU, no GPU): the two heads 40 minutes side by side on one thread
