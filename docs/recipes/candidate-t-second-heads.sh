@@ -41,3 +41,10 @@ for h in t t2; do
     robocal export "$W/$tag-cascade.pt" "$W/$tag.pt" --roi-heading-score 1
   done
 done
+
+# 7T was selected on the training-split sets and judged against version 7 on the ninth and
+# tenth held-out draws (docs/eval/heldout-sets-ninth-tenth-draws.json; the commands are in
+# docs/model-card.md, "Reproduce"); it ships as model/weights/husky_iiwa.pt (version 8).
+# After that, two more draws were rendered for the next candidate and left unread, with the
+# draw function of docs/recipes/candidate-i-heading-bins.sh:
+#     draw $W/draw11 988; draw $W/draw12 989   # docs/eval/heldout-sets-eleventh-twelfth-draws.json
