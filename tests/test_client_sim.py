@@ -296,8 +296,7 @@ def test_replayed_session_against_a_real_server(server, two_sequences: Path) -> 
     # Paced on the sensor's clock: never faster than 8 Hz and never in bursts. Slower only
     # where frames went out late (a busy machine: the server infers on the same cores), and
     # then each is counted as late, not hidden.
-    sent = [r.sent_at for r in recs]
-    assert min(b - a for a, b in zip(sent, sent[1:], strict=False)) >= 0.5 / 8.0 - 1e-3
+    assert np.diff([r.sent_at for r in recs]).min() >= 0.5 / 8.0 - 1e-3
     assert s.send_rate_hz is not None and s.send_rate_hz <= 8.0 * 1.05
     assert s.send_rate_hz >= 8.0 * 0.85 or s.late_frames > 0
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from robocal.geometry.boxes import points_in_box
-from robocal.geometry.transforms import T_from_list, inv_T, transform_points
+from robocal.geometry.transforms import T_from_list, inv_T, transform_points, wrap_angle
 from robocal.model.dataset import LABELLED, NO_ROBOT, Dataset
 from robocal.model.synth import SynthConfig, generate
 
@@ -208,14 +208,14 @@ def test_look_down_sequences_pitch_the_headset_as_asked_and_leave_other_sets_unc
         plan = plan_sequence(np.random.default_rng(seed), cfg, prof, 5.0, 6)
         pitch, yaw_off = plan.extra["look_down_deg"]
         assert 40.0 <= pitch <= 50.0 and abs(yaw_off) <= 30.0
-        for T_mb, T_mc in zip(plan.robot_poses, plan.camera_poses, strict=True):
-            axis = T_mc[:3, 2]  # the optical axis in the map (z up)
+        for T_map_base, T_map_cam in zip(plan.robot_poses, plan.camera_poses, strict=True):
+            axis = T_map_cam[:3, 2]  # the optical axis in the map (z up)
             assert np.degrees(np.arcsin(-axis[2])) == pytest.approx(pitch, abs=0.01)
-            c = T_mb[:3, :3] @ prof.box_center_base + T_mb[:3, 3]
-            to_robot = np.arctan2(*(c - T_mc[:3, 3])[1::-1])
-            off = np.degrees(np.angle(np.exp(1j * (np.arctan2(axis[1], axis[0]) - to_robot))))
+            p_map = transform_points(T_map_base, prof.box_center_base[None])[0]
+            to_robot = np.arctan2(*(p_map - T_map_cam[:3, 3])[1::-1])
+            off = np.degrees(wrap_angle(np.arctan2(axis[1], axis[0]) - to_robot))
             assert off == pytest.approx(yaw_off, abs=0.01)
             # The headset is still at head height.
-            assert cfg.head_height_m[0] - 0.03 <= T_mc[2, 3] <= cfg.head_height_m[1] + 0.03
+            assert cfg.head_height_m[0] - 0.03 <= T_map_cam[2, 3] <= cfg.head_height_m[1] + 0.03
     with pytest.raises(ValueError, match="look_down_pitch_deg"):
         SynthConfig(look_down_pitch_deg=(30.0, 90.0))

@@ -51,8 +51,7 @@ train_head() {  # NAME CROPS...
   local name=$1; shift
   robocal train-roi "$@" --checkpoint "$F" --out "$W/run_$name" --groups 64 --heading-bins 12 \
     --points 512 --resample-points --mirror 0.5 --time-budget 40 --threads 1
-  robocal export "$W/run_$name/best.pt" "$W/$name-cascade.pt" --then "$V3"
-  robocal export "$W/$name-cascade.pt" "$W/$name.pt" --roi-heading-score 1
+  robocal export "$W/run_$name/best.pt" "$W/$name.pt" --then "$V3" --roi-heading-score 1
 }
 train_head r "$C" "$CL" &
 r=$!

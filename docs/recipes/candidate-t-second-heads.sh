@@ -37,8 +37,7 @@ wait $t  # a failure in the background run fails the recipe (a bare wait returns
 for h in t t2; do
   for first in "R:$R" "7:$I"; do
     tag=${first%%:*}${h^^}
-    robocal export "${first#*:}" "$W/$tag-cascade.pt" --then "$W/run_$h/best.pt"
-    robocal export "$W/$tag-cascade.pt" "$W/$tag.pt" --roi-heading-score 1
+    robocal export "${first#*:}" "$W/$tag.pt" --then "$W/run_$h/best.pt" --roi-heading-score 1
   done
 done
 
