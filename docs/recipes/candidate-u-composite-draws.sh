@@ -1,0 +1,51 @@
+#!/bin/bash
+# The seventeenth session's candidates (issue #12; docs/model-card.md, "Tried: the heads
+# trained on four more composite draws"; the rule and its outcome:
+# docs/eval/rule-composite-draws-seventeenth-session.md).
+#
+#     bash docs/recipes/candidate-u-composite-draws.sh WORK_DIR
+#
+# Four more composite draws of the training split's real frames (the 45 with a floor, eight
+# placements each, seeds 17110-17113), cropped as candidate H's composites, and two heads
+# trained on candidate H's crops, the look-down crops and these: a second head U of version
+# 3's shape (head T's recipe) and a first head FU (candidate R's recipe). Candidate I's
+# recipe (docs/recipes/candidate-i-heading-bins.sh: crops-h, v5-first-stage.pt, run_bins),
+# candidate R's (docs/recipes/candidate-r-look-down-heads.sh: crops-ld, run_r) and candidate
+# T's (docs/recipes/candidate-t-second-heads.sh: run_t) must have run in WORK_DIR. On this
+# project's machine (2 vCPU, no GPU): the composites about 5 minutes, cropping about 4, the
+# two heads 40 minutes side by side on one thread each. Run it with the project's virtual
+# environment active (robocal, python).
+set -euo pipefail
+export GLIBC_TUNABLES=glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=17179869184
+W=${1:?WORK_DIR}
+C="$W/crops-h" CL="$W/crops-ld" F="$W/v5-first-stage.pt" R="$W/run_r/best.pt" I="$W/run_bins/best.pt"
+T="$W/run_t/best.pt" CW="$W/crops-cw" RC="$W/real-cw"
+for p in "$C" "$CL" "$F" "$R" "$I" "$T"; do
+  [ -e "$p" ] || { echo "missing $p: run the recipes of candidates I, R and T in $W first"; exit 2; }
+done
+trap 'kill $(jobs -p) 2>/dev/null || true' EXIT  # a failed step stops its background twin
+
+draw() { [ -d "$RC/comp-$1" ] || robocal composite --out "$RC/comp-$1" --split train --kind composites \
+  --per-frame 8 --seed "$2"; }
+draw c 17110 & a=$!; draw d 17111; wait $a
+draw e 17112 & a=$!; draw f 17113; wait $a
+
+# Version 5's proposals and three jittered true boxes per robot (30 % with any heading),
+# 2,048 points, three passes: as candidate H's composites (there seed 5).
+crops() { OMP_NUM_THREADS=1 robocal crops "$@" --checkpoint model/weights/husky_iiwa-v5.pt --out "$CW" \
+  --jitter-boxes 3 --any-yaw 0.3 --seed 7 --points 2048 --passes 3; }
+crops "$RC"/comp-c/tum_fr1_{xyz,plant} "$RC"/comp-d/tum_fr1_{xyz,plant} & a=$!
+crops "$RC"/comp-e/tum_fr1_{xyz,plant} "$RC"/comp-f/tum_fr1_{xyz,plant}
+wait $a
+
+robocal train-roi "$C" "$CL" "$CW" --checkpoint "$F" --out "$W/run_u" --groups 0 --points 512 \
+  --resample-points --mirror 0.5 --time-budget 40 --threads 1 & a=$!
+robocal train-roi "$C" "$CL" "$CW" --checkpoint "$F" --out "$W/run_fu" --groups 64 --heading-bins 12 \
+  --points 512 --resample-points --mirror 0.5 --time-budget 40 --threads 1
+wait $a  # a failure in the background run fails the recipe (a bare wait returns 0)
+
+# The four cascades of the rule, heading score 1.
+robocal export "$I" "$W/7U.pt" --then "$W/run_u/best.pt" --roi-heading-score 1
+robocal export "$R" "$W/RU.pt" --then "$W/run_u/best.pt" --roi-heading-score 1
+robocal export "$W/run_fu/best.pt" "$W/FT.pt" --then "$T" --roi-heading-score 1
+robocal export "$W/run_fu/best.pt" "$W/FU.pt" --then "$W/run_u/best.pt" --roi-heading-score 1
