@@ -50,12 +50,14 @@ python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets.json --checkpoin
 python benchmarks/eval_heldout.py --sets docs/eval/heldout-sets-fresh.json \
   --checkpoint $W/candidate-i.pt --names "candidate I" --json $W/candidate-i-fresh.json
 
-# A held-out draw as the fresh one: draw DIR SEED means the randomised sets SEED1-SEED4, the
-# composites 3 a frame SEED5 and 10 a frame 99${SEED:2}5 (981 -> 9811-9815, 9915).
+# A held-out draw as the fresh one: draw DIR SEED [SEED10] means the randomised sets
+# SEED1-SEED4, the composites 3 a frame SEED5 and 10 a frame SEED10, by default
+# 99${SEED:2}5 (981 -> 9811-9815, 9915). Every 99x5 seed was used by the twelfth draw, so
+# the thirteenth and fourteenth (963, 964) give SEED10 as SEED6: draw DIR 963 9636.
 L=model/lenses/hl2_longthrow_uv2xy_hl2ss.npy
 s() { [ -f "$1/meta.json" ] || robocal synth --out "$@" --workers 2; }
 draw() {
-  local T=$1 S=$2
+  local T=$1 S=$2 S10=${3:-99${2:2}5}
   s $T/r_real --frames 200 --seed ${S}1 --arm random --lut $L
   s $T/r_jit1 --frames 200 --seed ${S}2 --arm random --lut $L --lens-jitter-deg 1
   s $T/r_jit2 --frames 200 --seed ${S}3 --arm random --lens-jitter-deg 1
@@ -63,7 +65,7 @@ draw() {
   [ -d $T/composites ] || robocal composite --out $T/composites --split heldout \
     --kind composites --per-frame 3 --seed ${S}5
   [ -d $T/comp10 ] || robocal composite --out $T/comp10 --split heldout \
-    --kind composites --per-frame 10 --seed 99${S:2}5
+    --kind composites --per-frame 10 --seed $S10
 }
 # judge SETS_JSON ORDINAL SEED A B NAME_A NAME_B OUT: A against B on that draw's issue's set
 # (randomised and 3-a-frame composites pooled) and on its 10-a-frame composites.
