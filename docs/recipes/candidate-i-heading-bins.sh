@@ -67,15 +67,17 @@ draw() {
   [ -d $T/comp10 ] || robocal composite --out $T/comp10 --split heldout \
     --kind composites --per-frame 10 --seed $S10
 }
-# judge SETS_JSON ORDINAL SEED A B NAME_A NAME_B OUT: A against B on that draw's issue's set
-# (randomised and 3-a-frame composites pooled) and on its 10-a-frame composites.
+# judge SETS_JSON ORDINAL SEED A B NAME_A NAME_B OUT [SEED10]: A against B on that draw's
+# issue's set (randomised and 3-a-frame composites pooled) and on its 10-a-frame composites
+# (SEED10 as draw's: by default 99${SEED:2}5; judge ... thirteenth 963 ... OUT 9636).
 judge() {
+  local S10=${9:-99${3:2}5}
   python benchmarks/compare_ap.py --sets $1 \
     --set "randomised held-out, $2 draw: synth-3, 4 lenses (seeds ${3}1-${3}4)" \
     --set "composited real backgrounds, $2 draw (held-out frames, seed ${3}5)" \
     --checkpoint $4 --checkpoint $5 --names $6 $7 --cache $W/frames --json $8.json
   python benchmarks/compare_ap.py --sets $1 \
-    --set "composited real backgrounds, 10 placements per held-out frame, $2 draw (seed 99${3:2}5)" \
+    --set "composited real backgrounds, 10 placements per held-out frame, $2 draw (seed $S10)" \
     --checkpoint $4 --checkpoint $5 --names $6 $7 --cache $W/frames --json $8-comp10.json
 }
 
