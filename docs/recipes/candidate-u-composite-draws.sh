@@ -32,15 +32,20 @@ draw e 17112 & a=$!; draw f 17113; wait $a
 
 # Version 5's proposals and three jittered true boxes per robot (30 % with any heading),
 # 2,048 points, three passes: as candidate H's composites (there seed 5).
-crops() { OMP_NUM_THREADS=1 robocal crops "$@" --checkpoint model/weights/husky_iiwa-v5.pt --out "$CW" \
-  --jitter-boxes 3 --any-yaw 0.3 --seed 7 --points 2048 --passes 3; }
-crops "$RC"/comp-c/tum_fr1_{xyz,plant} "$RC"/comp-d/tum_fr1_{xyz,plant} & a=$!
-crops "$RC"/comp-e/tum_fr1_{xyz,plant} "$RC"/comp-f/tum_fr1_{xyz,plant}
+# The first two draws' crops go to crops-cw/a and the last two's to crops-cw/b, so that V2
+# (below) can take the first two alone. The seventeenth session wrote all eight files to one
+# folder (/tmp/v17/crops-cw, the composites under /tmp/v17/real): the crops do not depend on
+# the folder, but each dataset's draws are seeded by its path, so another WORK_DIR gives
+# other jitter.
+crops() { local out=$1; shift; OMP_NUM_THREADS=1 robocal crops "$@" --checkpoint model/weights/husky_iiwa-v5.pt \
+  --out "$out" --jitter-boxes 3 --any-yaw 0.3 --seed 7 --points 2048 --passes 3; }
+crops "$CW/a" "$RC"/comp-c/tum_fr1_{xyz,plant} "$RC"/comp-d/tum_fr1_{xyz,plant} & a=$!
+crops "$CW/b" "$RC"/comp-e/tum_fr1_{xyz,plant} "$RC"/comp-f/tum_fr1_{xyz,plant}
 wait $a
 
-robocal train-roi "$C" "$CL" "$CW" --checkpoint "$F" --out "$W/run_u" --groups 0 --points 512 \
+robocal train-roi "$C" "$CL" "$CW/a" "$CW/b" --checkpoint "$F" --out "$W/run_u" --groups 0 --points 512 \
   --resample-points --mirror 0.5 --time-budget 40 --threads 1 & a=$!
-robocal train-roi "$C" "$CL" "$CW" --checkpoint "$F" --out "$W/run_fu" --groups 64 --heading-bins 12 \
+robocal train-roi "$C" "$CL" "$CW/a" "$CW/b" --checkpoint "$F" --out "$W/run_fu" --groups 64 --heading-bins 12 \
   --points 512 --resample-points --mirror 0.5 --time-budget 40 --threads 1
 wait $a  # a failure in the background run fails the recipe (a bare wait returns 0)
 
@@ -49,3 +54,15 @@ robocal export "$I" "$W/7U.pt" --then "$W/run_u/best.pt" --roi-heading-score 1
 robocal export "$R" "$W/RU.pt" --then "$W/run_u/best.pt" --roi-heading-score 1
 robocal export "$W/run_fu/best.pt" "$W/FT.pt" --then "$T" --roi-heading-score 1
 robocal export "$W/run_fu/best.pt" "$W/FU.pt" --then "$W/run_u/best.pt" --roi-heading-score 1
+
+# The next second heads (docs/eval/rule-second-head-yaw-seventeenth-session.md): U's yaw
+# was worse, so V classifies its heading correction into 12 bins (as FU's first head does),
+# and V2 trains on only the first two of the four new composite draws. 35 minutes each on
+# one thread, side by side; each goes after FU's first head.
+robocal train-roi "$C" "$CL" "$CW/a" "$CW/b" --checkpoint "$F" --out "$W/run_v" --groups 0 --heading-bins 12 \
+  --points 512 --resample-points --mirror 0.5 --time-budget 35 --threads 1 & a=$!
+robocal train-roi "$C" "$CL" "$CW/a" --checkpoint "$F" --out "$W/run_v2" --groups 0 --points 512 \
+  --resample-points --mirror 0.5 --time-budget 35 --threads 1
+wait $a
+robocal export "$W/run_fu/best.pt" "$W/FV.pt" --then "$W/run_v/best.pt" --roi-heading-score 1
+robocal export "$W/run_fu/best.pt" "$W/FV2.pt" --then "$W/run_v2/best.pt" --roi-heading-score 1
