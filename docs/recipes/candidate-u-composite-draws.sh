@@ -25,10 +25,11 @@ for p in "$C" "$CL" "$F" "$R" "$I" "$T"; do
 done
 trap 'kill $(jobs -p) 2>/dev/null || true' EXIT  # a failed step stops its background twin
 
-draw() { [ -d "$RC/comp-$1" ] || robocal composite --out "$RC/comp-$1" --split train --kind composites \
-  --per-frame 8 --seed "$2"; }
-draw c 17110 & a=$!; draw d 17111; wait $a
-draw e 17112 & a=$!; draw f 17113; wait $a
+composites() {  # NAME SEED: one composite draw of the training frames (not a held-out draw)
+  [ -d "$RC/comp-$1" ] || robocal composite --out "$RC/comp-$1" --split train --kind composites \
+    --per-frame 8 --seed "$2"; }
+composites c 17110 & a=$!; composites d 17111; wait $a
+composites e 17112 & a=$!; composites f 17113; wait $a
 
 # Version 5's proposals and three jittered true boxes per robot (30 % with any heading),
 # 2,048 points, three passes: as candidate H's composites (there seed 5).
@@ -43,26 +44,30 @@ crops "$CW/a" "$RC"/comp-c/tum_fr1_{xyz,plant} "$RC"/comp-d/tum_fr1_{xyz,plant} 
 crops "$CW/b" "$RC"/comp-e/tum_fr1_{xyz,plant} "$RC"/comp-f/tum_fr1_{xyz,plant}
 wait $a
 
-robocal train-roi "$C" "$CL" "$CW/a" "$CW/b" --checkpoint "$F" --out "$W/run_u" --groups 0 --points 512 \
-  --resample-points --mirror 0.5 --time-budget 40 --threads 1 & a=$!
-robocal train-roi "$C" "$CL" "$CW/a" "$CW/b" --checkpoint "$F" --out "$W/run_fu" --groups 64 --heading-bins 12 \
-  --points 512 --resample-points --mirror 0.5 --time-budget 40 --threads 1
+train_head() {  # NAME MINUTES CROPS... -- FLAGS...: one head on the frozen first stage, one thread
+  local name=$1 minutes=$2; shift 2
+  local crops=(); while [ "$1" != -- ]; do crops+=("$1"); shift; done; shift
+  robocal train-roi "${crops[@]}" --checkpoint "$F" --out "$W/run_$name" --points 512 \
+    --resample-points --mirror 0.5 --time-budget "$minutes" --threads 1 "$@"
+}
+cascade() { robocal export "$1" "$W/$2.pt" --then "$3" --roi-heading-score 1; }  # FIRST NAME SECOND
+
+train_head u 40 "$C" "$CL" "$CW/a" "$CW/b" -- --groups 0 & a=$!
+train_head fu 40 "$C" "$CL" "$CW/a" "$CW/b" -- --groups 64 --heading-bins 12
 wait $a  # a failure in the background run fails the recipe (a bare wait returns 0)
 
-# The four cascades of the rule, heading score 1.
-robocal export "$I" "$W/7U.pt" --then "$W/run_u/best.pt" --roi-heading-score 1
-robocal export "$R" "$W/RU.pt" --then "$W/run_u/best.pt" --roi-heading-score 1
-robocal export "$W/run_fu/best.pt" "$W/FT.pt" --then "$T" --roi-heading-score 1
-robocal export "$W/run_fu/best.pt" "$W/FU.pt" --then "$W/run_u/best.pt" --roi-heading-score 1
+# The four cascades of the rule.
+cascade "$I" 7U "$W/run_u/best.pt"
+cascade "$R" RU "$W/run_u/best.pt"
+cascade "$W/run_fu/best.pt" FT "$T"
+cascade "$W/run_fu/best.pt" FU "$W/run_u/best.pt"
 
 # The next second heads (docs/eval/rule-second-head-yaw-seventeenth-session.md): U's yaw
 # was worse, so V classifies its heading correction into 12 bins (as FU's first head does),
 # and V2 trains on only the first two of the four new composite draws. 35 minutes each on
 # one thread, side by side; each goes after FU's first head.
-robocal train-roi "$C" "$CL" "$CW/a" "$CW/b" --checkpoint "$F" --out "$W/run_v" --groups 0 --heading-bins 12 \
-  --points 512 --resample-points --mirror 0.5 --time-budget 35 --threads 1 & a=$!
-robocal train-roi "$C" "$CL" "$CW/a" --checkpoint "$F" --out "$W/run_v2" --groups 0 --points 512 \
-  --resample-points --mirror 0.5 --time-budget 35 --threads 1
+train_head v 35 "$C" "$CL" "$CW/a" "$CW/b" -- --groups 0 --heading-bins 12 & a=$!
+train_head v2 35 "$C" "$CL" "$CW/a" -- --groups 0
 wait $a
-robocal export "$W/run_fu/best.pt" "$W/FV.pt" --then "$W/run_v/best.pt" --roi-heading-score 1
-robocal export "$W/run_fu/best.pt" "$W/FV2.pt" --then "$W/run_v2/best.pt" --roi-heading-score 1
+cascade "$W/run_fu/best.pt" FV "$W/run_v/best.pt"
+cascade "$W/run_fu/best.pt" FV2 "$W/run_v2/best.pt"
